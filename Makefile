@@ -1,0 +1,28 @@
+# One set-up for both README commands: `make demo` (the main job) and `make test` (the tests).
+# The venv is rebuilt only when pyproject.toml changes. torch is installed first, pinned to the
+# CPU wheel, so that no dependency can pull a CUDA build.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-stamp
+
+.PHONY: setup demo test lint
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[dev,sd,ray]'
+	npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/gloss run dags/smoke.yaml
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .

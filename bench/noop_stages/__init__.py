@@ -1,0 +1,1 @@
+"""Trivial stages for the engine benchmarks (bench/noop_rerun.py, bench/scale.py)."""

@@ -1,0 +1,186 @@
+"""Showing a run: overall and per-stage progress with an ETA, running stages' own progress, and
+failures with their logs. `RichDisplay` on a terminal, `PlainDisplay` lines elsewhere (CI logs)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import defaultdict
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from .plan import Node
+    from .runner import Summary
+
+
+class Display(Protocol):
+    def start(self, nodes: list[Node]) -> None: ...
+
+    def node_started(self, node: Node) -> None: ...
+
+    def node_done(self, node: Node) -> None: ...
+
+    def progress(self, running: dict[str, dict | None]) -> None: ...
+
+    def finish(self, summary: Summary) -> None: ...
+
+
+class QuietDisplay:
+    def start(self, nodes: list[Node]) -> None:
+        pass
+
+    def node_started(self, node: Node) -> None:
+        pass
+
+    def node_done(self, node: Node) -> None:
+        pass
+
+    def progress(self, running: dict[str, dict | None]) -> None:
+        pass
+
+    def finish(self, summary: Summary) -> None:
+        pass
+
+
+class _Eta:
+    """ETA from the mean seconds of runs executed so far, per stage, over the pending ones."""
+
+    def __init__(self, nodes: list[Node], slots: int):
+        self.pending: dict[str, int] = defaultdict(int)
+        for n in nodes:
+            self.pending[n.instance.name] += 1
+        self.seconds: dict[str, list[float]] = defaultdict(list)
+        self.slots = max(slots, 1)
+
+    def done(self, node: Node) -> None:
+        self.pending[node.instance.name] -= 1
+        if node.state == "ran":
+            self.seconds[node.instance.name].append(node.seconds)
+
+    def eta(self) -> float | None:
+        total, known = 0.0, False
+        for name, count in self.pending.items():
+            times = self.seconds.get(name)
+            if count and times:
+                total += count * sum(times) / len(times)
+                known = True
+        return total / self.slots if known else None
+
+
+def _fmt_eta(seconds: float | None) -> str:
+    if seconds is None:
+        return "ETA ?"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"ETA {h}h{m:02d}m" if h else f"ETA {m}m{s:02d}s"
+
+
+def _inner(state: dict | None) -> str:
+    if not state or not state.get("total"):
+        return ""
+    metrics = " ".join(f"{k}={v:.4g}" for k, v in state.get("metrics", {}).items())
+    return f"{state.get('desc', '')} {state['done']}/{state['total']} {metrics}".strip()
+
+
+def _failure_lines(summary: Summary) -> list[str]:
+    lines = []
+    for node in summary.failures:
+        where = f"stage {node.instance.name!r}" + (f" mesh {node.mesh.id!r}" if node.mesh else "")
+        lines.append(f"FAILED {where}: {node.error}\n  log: {node.log}")
+    return lines
+
+
+class PlainDisplay:
+    """One line per executed or failed run, and a progress line every `every` seconds."""
+
+    def __init__(self, slots: int = 1, every: float = 10.0, stream=None):
+        self.stream = stream or sys.stderr
+        self.slots, self.every = slots, every
+
+    def start(self, nodes: list[Node]) -> None:
+        self.total, self.count = len(nodes), 0
+        self.eta = _Eta(nodes, self.slots)
+        self.last = time.monotonic()
+
+    def _print(self, text: str) -> None:
+        print(text, file=self.stream, flush=True)
+
+    def node_started(self, node: Node) -> None:
+        pass
+
+    def node_done(self, node: Node) -> None:
+        self.count += 1
+        self.eta.done(node)
+        if node.state == "ran":
+            self._print(f"[{self.count}/{self.total}] ran {node.id} in {node.seconds:.1f}s")
+        elif node.state == "failed":
+            self._print(f"[{self.count}/{self.total}] FAILED {node.id}: {node.error}")
+
+    def progress(self, running: dict[str, dict | None]) -> None:
+        if time.monotonic() - self.last < self.every:
+            return
+        self.last = time.monotonic()
+        inner = "; ".join(f"{k} {_inner(v)}".strip() for k, v in running.items())
+        self._print(f"[{self.count}/{self.total}] {_fmt_eta(self.eta.eta())} running: {inner}")
+
+    def finish(self, summary: Summary) -> None:
+        for line in _failure_lines(summary):
+            self._print(line)
+
+
+class RichDisplay:
+    """A live panel: overall bar with ETA, one bar per stage instance, running runs' progress."""
+
+    def __init__(self, slots: int = 1):
+        from rich.console import Console
+
+        self.console = Console(stderr=True)
+        self.slots = slots
+
+    def start(self, nodes: list[Node]) -> None:
+        from rich.live import Live
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        self.eta = _Eta(nodes, self.slots)
+        self.bars = Progress(TextColumn("{task.description:<28}"), BarColumn(),
+                             MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                             console=self.console)
+        counts: dict[str, int] = defaultdict(int)
+        for n in nodes:
+            counts[n.instance.name] += 1
+        self.overall = self.bars.add_task("all", total=len(nodes), info="")
+        self.tasks = {name: self.bars.add_task(f"  {name}", total=c, info="")
+                      for name, c in counts.items()}
+        self.live = Live(self.bars, console=self.console, refresh_per_second=4, transient=False)
+        self.live.start()
+
+    def node_started(self, node: Node) -> None:
+        self.bars.update(self.tasks[node.instance.name], info=f"running {node.mesh_id}")
+
+    def node_done(self, node: Node) -> None:
+        self.eta.done(node)
+        self.bars.advance(self.tasks[node.instance.name])
+        self.bars.advance(self.overall)
+        self.bars.update(self.overall, info=_fmt_eta(self.eta.eta()))
+        if node.state == "failed":
+            self.console.print(f"[red]FAILED[/red] {node.id}: {node.error}")
+
+    def progress(self, running: dict[str, dict | None]) -> None:
+        for node_id, state in running.items():
+            instance, mesh = node_id.split("@")
+            self.bars.update(self.tasks[instance], info=f"{mesh}: {_inner(state)}")
+
+    def finish(self, summary: Summary) -> None:
+        for task in self.tasks.values():
+            self.bars.update(task, info="")
+        self.live.stop()
+        for line in _failure_lines(summary):
+            self.console.print(line)
+
+
+def make_display(kind: str, slots: int) -> Display:
+    if kind == "quiet":
+        return QuietDisplay()
+    if kind == "rich" or (kind == "auto" and sys.stderr.isatty()):
+        return RichDisplay(slots)
+    return PlainDisplay(slots)

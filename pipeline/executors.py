@@ -1,0 +1,78 @@
+"""Executors run `worker.execute(spec)` somewhere and return a future of its `RunResult`.
+
+The interface is small on purpose: `slots` (how many CPUs' worth of runs at once), `submit`,
+`restart` (after a worker died) and `shutdown`. The Ray executor lives in `ray_executor.py`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Protocol
+
+from .worker import RunResult, RunSpec, execute
+
+
+class Executor(Protocol):
+    slots: int
+
+    def submit(self, spec: RunSpec) -> Future[RunResult]: ...
+
+    def restart(self) -> None: ...
+
+    def shutdown(self) -> None: ...
+
+
+class InlineExecutor:
+    """Runs each stage in the driver process, one at a time (debugging, tests, tiny DAGs)."""
+
+    slots = 1
+
+    def submit(self, spec: RunSpec) -> Future[RunResult]:
+        future: Future[RunResult] = Future()
+        try:
+            future.set_result(execute(spec))
+        except BaseException as exc:  # handed to the driver through the future
+            future.set_exception(exc)
+        return future
+
+    def restart(self) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+class LocalExecutor:
+    """A pool of `jobs` worker processes on this machine (spawned, so no state is inherited)."""
+
+    def __init__(self, jobs: int):
+        if jobs < 1:
+            raise ValueError(f"--jobs must be at least 1, got {jobs}")
+        self.slots = jobs
+        self._context = multiprocessing.get_context("spawn")
+        self._pool = ProcessPoolExecutor(jobs, mp_context=self._context)
+
+    def submit(self, spec: RunSpec) -> Future[RunResult]:
+        return self._pool.submit(execute, spec)
+
+    def restart(self) -> None:
+        """Replace the pool once it is broken (a worker was killed); a healthy pool is kept."""
+        if getattr(self._pool, "_broken", False):
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = ProcessPoolExecutor(self.slots, mp_context=self._context)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_executor(kind: str, jobs: int, ray_address: str | None = None) -> Executor:
+    if kind == "inline":
+        return InlineExecutor()
+    if kind == "local":
+        return LocalExecutor(jobs)
+    if kind == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(address=ray_address, jobs=jobs)
+    raise ValueError(f"unknown executor {kind!r}; choose inline, local or ray")

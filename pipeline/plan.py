@@ -1,0 +1,255 @@
+"""From a DAG to runs: nodes (stage instance x mesh), their dependencies, and cache keys.
+
+The cache key of a run is the digest of::
+
+    {schema, stage, version, code, params}   -- the stage part, shared by many runs
+    inputs                                   -- content digests of every input
+    seed                                     -- from (DAG seed, mesh id, stage name)
+
+so equal keys mean equal work: the stored result is restored instead of recomputed, and an
+upstream re-run whose output is byte-identical changes no downstream key (early cutoff).
+"""
+
+from __future__ import annotations
+
+import graphlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .context import MeshEntry
+from .dag import Dag, Instance, Wire
+from .hashing import CodeFingerprint, canonical_json, code_fingerprint, digest_bytes, digest_json
+from .stage import MeshSource, path_fields
+from .store import SCHEMA, Store
+
+
+def derive_seed(dag_seed: int, mesh_id: str, stage_name: str) -> int:
+    return int(digest_bytes(f"{dag_seed}:{mesh_id}:{stage_name}".encode())[:15], 16)
+
+
+@dataclass(eq=False)
+class Node:
+    """One run of a stage instance: for one mesh, or (mesh None) over all meshes."""
+
+    instance: Instance
+    mesh: MeshEntry | None
+    deps: dict[str, Any] = field(default_factory=dict)  # input -> Node | {mesh: Node} | None
+    key: str | None = None
+    fields: dict[str, Any] | None = None
+    outputs: dict[str, dict] | None = None
+    state: str = "pending"  # pending | restored | ran | failed | skipped | not_run
+    error: str | None = None
+    log: str = ""
+    seconds: float = 0.0
+
+    @property
+    def id(self) -> str:
+        return f"{self.instance.name}@{self.mesh.id if self.mesh else '*'}"
+
+    @property
+    def mesh_id(self) -> str:
+        return self.mesh.id if self.mesh else "*"
+
+    def upstream(self) -> list[Node]:
+        out: list[Node] = []
+        for dep in self.deps.values():
+            if isinstance(dep, Node):
+                out.append(dep)
+            elif isinstance(dep, dict):
+                out.extend(dep.values())
+        return out
+
+    def __repr__(self) -> str:
+        return f"Node({self.id}, {self.state})"
+
+
+class PlanError(ValueError):
+    pass
+
+
+@dataclass
+class Plan:
+    dag: Dag
+    nodes: list[Node]  # topological order
+
+    def by_id(self) -> dict[str, Node]:
+        return {n.id: n for n in self.nodes}
+
+
+def build_plan(dag: Dag, targets: list[str] | None = None, meshes: list[str] | None = None
+               ) -> Plan:
+    """All runs of the DAG, or those needed for `targets` (instance names), for `meshes`."""
+    for t in targets or []:
+        if t not in dag.instances:
+            from .dag import suggest
+
+            raise PlanError(f"no stage instance {t!r} in {dag.path.name}; "
+                            f"{suggest(t, list(dag.instances))}instances: "
+                            f"{', '.join(dag.instances)}")
+    for m in meshes or []:
+        if m not in dag.mesh_ids:
+            from .dag import suggest
+
+            raise PlanError(f"no mesh {m!r} in {dag.path.name}; {suggest(m, dag.mesh_ids)}"
+                            f"meshes: {', '.join(dag.mesh_ids[:20])}")
+    nodes: dict[str, Node] = {}
+
+    def get(instance: str, mesh_id: str | None) -> Node | None:
+        inst = dag.instances[instance]
+        if inst.stage.scope == "all_meshes":
+            mesh_id = None
+        elif mesh_id not in dag.instance_meshes(instance):
+            return None
+        node_id = f"{instance}@{mesh_id or '*'}"
+        if node_id in nodes:
+            return nodes[node_id]
+        node = Node(inst, dag.mesh(mesh_id) if mesh_id else None)
+        nodes[node_id] = node
+        for input_name, wire in inst.wiring.items():
+            if not isinstance(wire, Wire):
+                node.deps[input_name] = wire  # MeshSource or None
+                continue
+            producer = dag.instances[wire.instance]
+            if producer.stage.scope == "all_meshes":
+                node.deps[input_name] = get(wire.instance, None)
+            elif inst.stage.scope == "all_meshes":
+                node.deps[input_name] = {m: get(wire.instance, m)
+                                         for m in dag.instance_meshes(wire.instance)}
+            else:
+                dep = get(wire.instance, wire.mesh or mesh_id)
+                if dep is None and not wire.optional:
+                    raise PlanError(f"{node_id}: input {input_name!r} needs {wire} for mesh "
+                                    f"{wire.mesh or mesh_id!r}, which that instance does not run")
+                node.deps[input_name] = dep
+        return node
+
+    names = targets or list(dag.instances)
+    for name in names:
+        inst = dag.instances[name]
+        if inst.stage.scope == "all_meshes":
+            if meshes and not targets:
+                continue  # an aggregate needs every mesh; run it without --mesh
+            get(name, None)
+        else:
+            for m in dag.instance_meshes(name):
+                if not meshes or m in meshes:
+                    get(name, m)
+    graph = {n: set(n.upstream()) for n in nodes.values()}
+    order = list(graphlib.TopologicalSorter(graph).static_order())
+    return Plan(dag, order)
+
+
+class KeyMaker:
+    """Computes cache keys; caches what is shared between runs (code and parameter digests)."""
+
+    def __init__(self, dag: Dag, store: Store):
+        self.dag, self.store = dag, store
+        self._code: dict[str, CodeFingerprint] = {}
+        self._static: dict[tuple[str, str], tuple[str, dict]] = {}
+        self._sources: dict[str, str] = {}
+
+    def code(self, module: str) -> CodeFingerprint:
+        if module not in self._code:
+            self._code[module] = code_fingerprint(module, self.dag.project_root)
+        return self._code[module]
+
+    def params_json(self, node: Node) -> dict:
+        params = self.dag.params_for(node.instance.name, node.mesh.id if node.mesh else None)
+        values = params.model_dump(mode="json")
+        for name in path_fields(type(params)):
+            if values.get(name) is not None:
+                values[name] = {"digest": self.store.stat_cache.digest(Path(values[name]))}
+        return values
+
+    def static(self, node: Node) -> tuple[str, dict]:
+        inst = node.instance
+        mesh_id = node.mesh.id if node.mesh else ""
+        variant = mesh_id if inst.name in self.dag.mesh_params.get(mesh_id, {}) else ""
+        cache_key = (inst.name, variant)
+        if cache_key not in self._static:
+            stage = inst.stage
+            fields = {"schema": SCHEMA, "stage": stage.name, "version": stage.version,
+                      "code": self.code(stage.module).digest, "params": self.params_json(node)}
+            self._static[cache_key] = (canonical_json(fields), fields)
+        return self._static[cache_key]
+
+    def source_digest(self, mesh: MeshEntry, spec: MeshSource) -> str:
+        if mesh.id not in self._sources:
+            if mesh.path is None:
+                self._sources[mesh.id] = digest_json({"generate": mesh.generate})
+            else:
+                companions = spec.companions(mesh.path) if spec.companions else []
+                files = {p.name: self.store.stat_cache.digest(p) for p in companions
+                         if Path(p).exists()}
+                self._sources[mesh.id] = digest_json(
+                    {"file": self.store.stat_cache.digest(mesh.path), "companions": files})
+        return self._sources[mesh.id]
+
+    def input_digests(self, node: Node) -> dict[str, Any] | None:
+        """Digests of the node's inputs, or None while an upstream result is unknown."""
+        out: dict[str, Any] = {}
+        for name, dep in node.deps.items():
+            if dep is None:
+                out[name] = None
+            elif isinstance(dep, MeshSource):
+                if node.mesh is None:
+                    raise PlanError(f"{node.id}: a MeshSource input needs a per-mesh stage")
+                out[name] = self.source_digest(node.mesh, dep)
+            elif isinstance(dep, Node):
+                if dep.outputs is None:
+                    return None
+                out[name] = dep.outputs[self._wire(node, name).output]["digest"]
+            else:
+                digests = {}
+                for m, n in dep.items():
+                    if n.outputs is None:
+                        return None
+                    digests[m] = n.outputs[self._wire(node, name).output]["digest"]
+                out[name] = digests
+        return out
+
+    @staticmethod
+    def _wire(node: Node, name: str) -> Wire:
+        return node.instance.wiring[name]  # type: ignore[return-value]
+
+    def key(self, node: Node) -> bool:
+        """Fill node.key and node.fields; False while an upstream result is unknown."""
+        inputs = self.input_digests(node)
+        if inputs is None:
+            return False
+        static_json, static_fields = self.static(node)
+        seed = derive_seed(self.dag.seed, node.mesh_id, node.instance.stage.name)
+        node.key = digest_bytes(
+            f"{static_json}|{canonical_json(inputs)}|{seed}".encode())
+        node.fields = {**static_fields, "inputs": inputs, "seed": seed}
+        return True
+
+
+def input_paths(store: Store, node: Node) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(paths the stage reads, manifest entries {source, digests}) of a node's inputs."""
+    paths: dict[str, Any] = {}
+    entries: dict[str, Any] = {}
+    for name, dep in node.deps.items():
+        wire = node.instance.wiring[name]
+        if dep is None:
+            paths[name] = None
+            entries[name] = None
+        elif isinstance(dep, MeshSource):
+            assert node.mesh is not None
+            paths[name] = node.mesh.path
+            entries[name] = {"source": "mesh", "path": str(node.mesh.path or ""),
+                             "generate": node.mesh.generate}
+        elif isinstance(dep, Node):
+            record = dep.outputs[wire.output]
+            paths[name] = store.output_path(record)
+            entries[name] = {"source": f"{dep.id}.{wire.output}",
+                             "digests": {dep.mesh_id: record["digest"]},
+                             "keys": {dep.mesh_id: dep.key}}
+        else:
+            recs = {m: n.outputs[wire.output] for m, n in dep.items()}
+            paths[name] = {m: store.output_path(r) for m, r in recs.items()}
+            entries[name] = {"source": f"{wire.instance}.{wire.output}@*",
+                             "digests": {m: r["digest"] for m, r in recs.items()},
+                             "keys": {m: n.key for m, n in dep.items()}}
+    return paths, entries

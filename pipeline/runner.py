@@ -1,0 +1,288 @@
+"""The driver: decides what is cached, submits the rest to an executor, records the results.
+
+Scheduling is topological (graphlib) and dynamic: a run is keyed as soon as its inputs are
+known, restored in the driver when its key is in the store (one stat per output file), and
+submitted otherwise. Executors return only output records (digests); artifacts never travel.
+"""
+
+from __future__ import annotations
+
+import graphlib
+import time
+from collections import deque
+from collections.abc import Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from typing import Any
+
+from .dag import Dag
+from .display import Display, QuietDisplay
+from .executors import Executor
+from .explain import diff_fields
+from .plan import KeyMaker, Node, Plan, PlanError, build_plan, input_paths
+from .store import Store
+from .worker import RunResult, RunSpec, read_progress
+
+
+@dataclass
+class Summary:
+    ran: int = 0
+    restored: int = 0
+    failed: int = 0
+    skipped: int = 0
+    not_run: int = 0
+    seconds: float = 0.0
+    failures: list[Node] = field(default_factory=list)
+    nodes: list[Node] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.failed == 0 and self.skipped == 0 and self.not_run == 0
+
+    def line(self) -> str:
+        extra = ""
+        if self.skipped:
+            extra += f" skipped={self.skipped}"
+        if self.not_run:
+            extra += f" not_run={self.not_run}"
+        return (f"ran={self.ran} restored={self.restored} failed={self.failed}{extra} "
+                f"seconds={self.seconds:.2f}")
+
+
+@dataclass
+class NodeStatus:
+    node: Node
+    state: str  # cached | will-run
+    reasons: list[str]
+
+
+class Runner:
+    def __init__(self, dag: Dag, store: Store, executor: Executor | None = None, *,
+                 targets: list[str] | None = None, meshes: list[str] | None = None,
+                 force: Iterable[str] = (), keep_going: bool | None = None,
+                 display: Display | None = None, echo_log: bool = False,
+                 pinned: bool = False):
+        self.dag, self.store, self.executor = dag, store, executor
+        self.plan: Plan = build_plan(dag, targets, meshes)
+        self.force = set(force)
+        unknown = self.force - set(dag.instances)
+        if unknown:
+            raise PlanError(f"--force names unknown stage instance(s) {sorted(unknown)}; "
+                             f"instances: {', '.join(dag.instances)}")
+        self.keep_going = dag.keep_going if keep_going is None else keep_going
+        self.display = display or QuietDisplay()
+        self.echo_log, self.pinned = echo_log, pinned
+        self.keys = KeyMaker(dag, store)
+        self.state = store.read_dag_state(dag.name)
+
+    # --- shared resolution ---------------------------------------------------------------
+    def _restore(self, node: Node) -> bool:
+        """Key the node and restore it from the store if possible."""
+        if not self.keys.key(node):
+            return False
+        if node.instance.name in self.force:
+            return False
+        cached = self.state["nodes"].get(node.id)
+        outputs = self.store.valid_outputs(node.key, cached)
+        if outputs is None:
+            return False
+        node.outputs = outputs
+        node.state = "restored"
+        return True
+
+    def _spec(self, node: Node) -> RunSpec:
+        paths, entries = input_paths(self.store, node)
+        stage = node.instance.stage
+        params = self.dag.params_for(node.instance.name, node.mesh.id if node.mesh else None)
+        return RunSpec(
+            key=node.key, store_root=str(self.store.root), module=stage.module,
+            stage_name=stage.name, instance=node.instance.name, dag=self.dag.name,
+            mesh=node.mesh, params=params.model_dump(mode="python"),
+            meshes=self.dag.meshes if stage.scope == "all_meshes" else [],
+            inputs=paths, manifest_inputs=entries, fields=node.fields,
+            code_modules=self.keys.code(stage.module).modules, seed=node.fields["seed"],
+            cpus=stage.resources.cpus, force=node.instance.name in self.force,
+            pinned=self.pinned, echo_log=self.echo_log,
+            sys_path=[str(self.dag.project_root)],
+        )
+
+    # --- status --------------------------------------------------------------------------
+    def status(self) -> list[NodeStatus]:
+        out = []
+        for node in self.plan.nodes:
+            waiting = [d for d in node.upstream() if d.outputs is None]
+            if waiting:
+                names = sorted({d.instance.name for d in waiting})
+                out.append(NodeStatus(node, "will-run", [f"upstream {', '.join(names)} will run"]))
+                continue
+            if self._restore(node):
+                out.append(NodeStatus(node, "cached", []))
+                continue
+            out.append(NodeStatus(node, "will-run", self._reasons(node)))
+        self.store.stat_cache.save()
+        return out
+
+    def _reasons(self, node: Node) -> list[str]:
+        if node.instance.name in self.force:
+            return ["forced"]
+        prev = self.state["nodes"].get(node.id)
+        if prev is None:
+            return ["never run in this DAG"]
+        if prev["key"] == node.key:
+            return ["outputs missing or corrupted in the store"]
+        manifest = self.store.read_manifest(prev["key"])
+        if manifest is None:
+            return ["previous run no longer in the store"]
+        new_modules = self.keys.code(node.instance.stage.module).modules
+        return diff_fields(manifest["fields"], node.fields, manifest.get("code_modules"),
+                           new_modules) or ["key changed"]
+
+    def explain(self, instance: str, mesh: str | None) -> list[str]:
+        """What changed in the key of (instance, mesh) since its last run in this DAG."""
+        target = f"{instance}@{mesh or '*'}"
+        for st in self.status():
+            if st.node.id == target:
+                if st.state == "cached":
+                    return [f"{target} is cached (key {st.node.key[:16]}): nothing changed"]
+                return [f"{target} will run:"] + [f"  {r}" for r in st.reasons]
+        raise ValueError(f"{target} is not part of this DAG's plan; check the stage name and "
+                         "--mesh")
+
+    # --- run -----------------------------------------------------------------------------
+    def run(self) -> Summary:
+        assert self.executor is not None, "Runner.run needs an executor"
+        start = time.time()
+        summary = Summary(nodes=self.plan.nodes)
+        graph = {n: set(n.upstream()) for n in self.plan.nodes}
+        sorter = graphlib.TopologicalSorter(graph)
+        sorter.prepare()
+        queue: deque[Node] = deque()
+        running: dict[Future, list[Node]] = {}
+        by_key: dict[str, Future] = {}
+        retried: set[str] = set()  # keys whose worker died once: retried one at a time
+        isolating: set[str] = set()
+        used = 0
+        stopping = False
+        self.display.start(self.plan.nodes)
+
+        def finish(node: Node) -> None:
+            sorter.done(node)
+            self.display.node_done(node)
+            if node.state == "failed":
+                summary.failures.append(node)
+
+        while sorter.is_active():
+            for node in sorter.get_ready():
+                if stopping:
+                    node.state = "not_run"
+                    finish(node)
+                elif any(d.state in ("failed", "skipped", "not_run") for d in node.upstream()):
+                    node.state = "skipped"
+                    node.error = "an upstream run failed"
+                    finish(node)
+                elif self._restore(node):
+                    finish(node)
+                else:
+                    queue.append(node)
+            while queue and not stopping:
+                node = queue[0]
+                if node.key in by_key:  # same work already in flight: share it
+                    queue.popleft()
+                    running[by_key[node.key]].append(node)
+                    continue
+                need = min(node.instance.stage.resources.cpus, self.executor.slots)
+                if (isolating and running) or (used and used + need > self.executor.slots):
+                    break
+                queue.popleft()
+                future = self.executor.submit(self._spec(node))
+                running[future] = [node]
+                by_key[node.key] = future
+                used += need
+                node.state = "running"
+                self.display.node_started(node)
+            if not running:
+                if queue and stopping:
+                    for node in queue:
+                        node.state = "not_run"
+                        finish(node)
+                    queue.clear()
+                continue
+            done, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+            if not done:
+                self.display.progress({n.id: read_progress(self.store, n.key)
+                                       for nodes in running.values() for n in nodes})
+                continue
+            for future in done:
+                nodes = running.pop(future)
+                key = nodes[0].key
+                by_key.pop(key, None)
+                used -= min(nodes[0].instance.stage.resources.cpus, self.executor.slots)
+                isolating.discard(key)
+                try:
+                    result: RunResult = future.result()
+                except BrokenProcessPool:
+                    self.executor.restart()
+                    if key not in retried:
+                        retried.add(key)
+                        isolating.add(key)
+                        queue.extendleft(reversed(nodes))
+                        continue
+                    result = RunResult(key, None, True, error="the worker process died (killed "
+                                       "or crashed) on two attempts; see the log",
+                                       log=str(self.store.log_path(key)))
+                except Exception as exc:  # an executor-level failure: report, keep the driver up
+                    result = RunResult(key, None, True, error=f"{type(exc).__name__}: {exc}",
+                                       log=str(self.store.log_path(key)))
+                for node in nodes:
+                    self._record(node, result)
+                    finish(node)
+                if result.error and not self.keep_going:
+                    stopping = True
+        for node in self.plan.nodes:
+            summary.ran += node.state == "ran"
+            summary.restored += node.state == "restored"
+            summary.failed += node.state == "failed"
+            summary.skipped += node.state == "skipped"
+            summary.not_run += node.state == "not_run"
+        self._save_state()
+        self.store.stat_cache.save()
+        summary.seconds = time.time() - start
+        self.display.finish(summary)
+        return summary
+
+    def _record(self, node: Node, result: RunResult) -> None:
+        node.seconds, node.log = result.seconds, result.log
+        if result.error:
+            node.state, node.error = "failed", result.error
+            return
+        node.outputs = result.outputs
+        node.state = "ran" if result.computed else "restored"
+
+    def _save_state(self) -> None:
+        """Record the latest run of every node (for status, explain and gc) and its views."""
+        nodes = self.state["nodes"]
+        fresh_views = not (self.store.root / "views" / self.dag.name).exists()
+        changed = False
+        for node in self.plan.nodes:
+            if node.outputs is None:
+                continue
+            prev = nodes.get(node.id)
+            if prev is None or prev.get("key") != node.key or prev.get("outputs") != node.outputs:
+                mtime = self.store.manifest_path(node.key).stat().st_mtime_ns
+                nodes[node.id] = {"key": node.key, "manifest_mtime_ns": mtime,
+                                  "outputs": node.outputs}
+                changed = True
+            elif not fresh_views:
+                continue
+            for name, record in node.outputs.items():
+                self.store.update_view(self.dag.name, node.mesh_id, node.instance.name, name,
+                                       record)
+        if changed or "file" not in self.state:
+            self.state["file"] = str(self.dag.path)
+            self.store.write_dag_state(self.dag.name, self.state)
+
+    def outputs_of(self, node: Node) -> dict[str, Any]:
+        """Readable view paths of a node's outputs."""
+        base = self.store.root / "views" / self.dag.name / node.mesh_id / node.instance.name
+        return {name: base / name for name in (node.outputs or {})}

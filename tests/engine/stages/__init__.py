@@ -1,0 +1,1 @@
+"""Test-only stages for the engine tests: tiny, deterministic, and controllable."""

@@ -1,0 +1,184 @@
+"""Cache hits and misses: what re-runs after each kind of change (tests 1-4 of the issue)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import textwrap
+
+from pipeline.dag import load_dag
+from pipeline.executors import InlineExecutor
+from pipeline.runner import Runner
+
+ALL = {f"{s}@{m}" for s in ("source", "double", "length", "tail") for m in ("a", "b")}
+
+
+def test_first_run_computes_everything_second_run_nothing(env):
+    first = env.run()
+    assert env.ran(first) == ALL
+    assert (first.ran, first.restored, first.failed) == (8, 0, 0)
+    second = env.run()
+    assert env.ran(second) == set()
+    assert (second.ran, second.restored) == (0, 8)
+    manifests = list((env.store.root / "runs").glob("*/*.json"))
+    assert len(manifests) == 8
+
+
+def test_param_change_reruns_stage_and_descendants_only(env):
+    env.run()
+    env.write(env.dag_path.read_text().replace("double: {}", "double: {params: {factor: 3}}"))
+    summary = env.run()
+    # double's output changed, so length re-runs; its output (length // 1000) did not: tail is
+    # restored (early cutoff), and source is untouched.
+    assert env.ran(summary) == {"double@a", "double@b", "length@a", "length@b"}
+
+
+def test_param_change_reruns_descendants_when_output_changes(env):
+    env.run()
+    text = env.dag_path.read_text().replace("double: {}", "double: {params: {factor: 3}}")
+    env.write(text.replace("length: {}", "length: {params: {bucket: 1}}"))
+    summary = env.run()
+    assert env.ran(summary) == {f"{s}@{m}" for s in ("double", "length", "tail")
+                                for m in ("a", "b")}
+
+
+def test_per_mesh_override_reruns_only_that_mesh(env):
+    env.run()
+    text = env.dag_path.read_text().replace(
+        "- {id: b, path: b.txt}", "- {id: b, path: b.txt, params: {length: {bucket: 2}}}")
+    env.write(text)
+    summary = env.run()
+    assert env.ran(summary) == {"length@b", "tail@b"}
+
+
+def test_input_file_change_reruns_that_mesh_only(env):
+    env.run()
+    (env.root / "a.txt").write_text("alpha, changed")
+    summary = env.run()
+    # bucket=1000 makes length's output identical: early cutoff stops at length.
+    assert env.ran(summary) == {"source@a", "double@a", "length@a"}
+
+
+def test_early_cutoff_stops_at_byte_identical_output(env):
+    env.write(env.dag_path.read_text().replace("length: {}", "length: {params: {bucket: 1}}"))
+    env.run()
+    (env.root / "a.txt").write_text("alphx")  # same length, different content
+    summary = env.run()
+    assert env.ran(summary) == {"source@a", "double@a", "length@a"}
+    assert "tail@a" not in env.ran(summary)
+
+
+def _code_env(env, body: str):
+    pkg = env.root / "codepkg"
+    (pkg / "sub").mkdir(parents=True, exist_ok=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "helper.py").write_text("def scale(x):\n    return x * 2\n")
+    (pkg / "tail.py").write_text(textwrap.dedent(body))
+    if str(env.root) not in sys.path:
+        sys.path.insert(0, str(env.root))
+    env.write("""
+        name: code
+        stages_package: codepkg
+        meshes: [{id: a, generate: {n: 1}}]
+        stages:
+          tail: {}
+    """)
+    return pkg
+
+
+STAGE = '''
+"""Writes a number."""
+from pipeline import Context, stage
+
+from codepkg import helper
+
+
+@stage(outputs={"out": "out.txt"})
+def tail(ctx: Context) -> None:
+    ctx.outputs["out"].write_text(str(helper.scale(21)))
+'''
+
+
+def _bump(path, text):
+    path.write_text(text)
+    st = path.stat()
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10_000_000))
+
+
+def test_code_change_reruns_but_comment_or_format_change_does_not(env):
+    pkg = _code_env(env, STAGE)
+    assert env.ran(env.run()) == {"tail@a"}
+    assert env.ran(env.run()) == set()
+    # Comments, blank lines, docstrings and formatting: no re-run.
+    _bump(pkg / "tail.py", STAGE.replace('"""Writes a number."""', '"""Writes 42."""\n# note')
+          .replace("str(helper.scale(21)))", "str( helper.scale( 21 ) ))  # the answer"))
+    assert env.ran(env.run()) == set()
+    # A real change in the stage module: re-run.
+    _bump(pkg / "tail.py", STAGE.replace("scale(21)", "scale(22)"))
+    assert env.ran(env.run()) == {"tail@a"}
+    # A change in an imported project module: re-run.
+    _bump(pkg / "helper.py", "def scale(x):\n    return x * 3\n")
+    summary = env.run()
+    assert env.ran(summary) == {"tail@a"}
+    out = summary.nodes[0].outputs["out"]
+    assert env.store.output_path(out).read_text() == "66"
+
+
+def test_instances_aggregates_cross_mesh_and_optional_inputs(env):
+    env.write("""
+        name: t2
+        stages_package: tests.engine.stages
+        meshes:
+          - {id: a, path: a.txt}
+          - {id: b, path: b.txt}
+        stages:
+          source: {}
+          double: {}
+          triple: {stage: double, params: {factor: 3}}
+          summary: {}
+          summary3: {stage: summary, inputs: {data: triple.data}}
+          length: {inputs: {data: {from: triple.data, mesh: a}}, meshes: [b]}
+          tail: {meshes: [b]}
+    """)
+    summary = env.run()
+    assert summary.ok
+    nodes = {n.id: n for n in summary.nodes}
+    assert set(nodes) == {"source@a", "source@b", "double@a", "double@b", "triple@a",
+                          "triple@b", "summary@*", "summary3@*", "length@b", "tail@b"}
+    read = lambda n, o: env.store.output_path(nodes[n].outputs[o]).read_text()  # noqa: E731
+    assert read("summary@*", "summary") == "a: 10\nb: 8"
+    assert read("summary3@*", "summary") == "a: 15\nb: 12"
+    assert read("length@b", "length") == "0"  # from mesh a's triple: 15 // 1000
+    assert read("tail@b", "out").endswith(" None")  # optional input absent
+    manifest = env.store.read_manifest(nodes["length@b"].key)
+    assert manifest["inputs"]["data"]["source"] == "triple@a.data"
+
+
+def test_seed_derives_from_dag_seed_mesh_and_stage(env):
+    first = {n.id: n for n in env.run().nodes}
+    tail_a = env.store.output_path(first["tail@a"].outputs["out"]).read_text()
+    tail_b = env.store.output_path(first["tail@b"].outputs["out"]).read_text()
+    assert tail_a.split()[1] != tail_b.split()[1]
+    env.write(env.dag_path.read_text().replace("seed: 3", "seed: 4"))
+    assert {n.id for n in env.run().nodes if n.state == "ran"} == ALL
+
+
+def test_views_link_into_the_store(env):
+    env.run()
+    view = env.store.root / "views" / "t" / "a" / "double" / "parts"
+    assert view.is_symlink()
+    assert sorted(p.name for p in view.iterdir()) == ["part0.txt", "part1.txt"]
+    assert (view / "part0.txt").read_text() == "0:alpha"
+    state = json.loads((env.store.root / "dags" / "t.json").read_text())
+    assert set(state["nodes"]) == ALL
+
+
+def test_force_rerun_gives_identical_digests(env):
+    first = {n.id: n.outputs for n in env.run().nodes}
+    summary = Runner(load_dag(env.dag_path), env.store, InlineExecutor(),
+                     force=["double"]).run()
+    assert env.ran(summary) == {"double@a", "double@b"}
+    assert {n.id: n.outputs["data"]["digest"] for n in summary.nodes if "data" in
+            (n.outputs or {})} == {k: v["data"]["digest"] for k, v in first.items() if "data" in v}

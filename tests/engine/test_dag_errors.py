@@ -1,0 +1,110 @@
+"""Every bad-DAG error is one clear line naming file, line, key and fix (test 8)."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.dag import DagError, load_dag
+
+HEAD = """name: t
+stages_package: tests.engine.stages
+meshes:
+  - {id: a, path: a.txt}
+"""
+
+
+def _err(env, text: str) -> str:
+    env.write(text)
+    with pytest.raises(DagError) as info:
+        load_dag(env.dag_path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(str(env.dag_path))
+    return message
+
+
+def test_unknown_stage_suggests_close_match(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  dubble: {}\n")
+    assert f"{env.dag_path}:7: stages.dubble: no stage module tests.engine.stages.dubble" in msg
+    assert "did you mean 'double'?" in msg
+
+
+def test_unknown_parameter_suggests_close_match(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  double: {params: {factr: 3}}\n")
+    assert ":7: stages.double.params.factr: unknown parameter of stage 'double'" in msg
+    assert "did you mean 'factor'?" in msg and "parameters: factor" in msg
+
+
+def test_bad_parameter_value(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  double:\n    params:\n      factor: 0\n")
+    assert ":9: stages.double.params.factor: Input should be greater than or equal to 1" in msg
+    assert "(got 0)" in msg
+
+
+def test_cycle(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n"
+               "  double: {inputs: {data: triple.data}}\n"
+               "  triple: {stage: double, inputs: {data: double.data}}\n")
+    assert "stages form a cycle:" in msg
+    assert "double -> triple -> double" in msg or "triple -> double -> triple" in msg
+
+
+def test_missing_input_producer(env):
+    msg = _err(env, HEAD + "stages:\n  double: {}\n")
+    assert ("stages.double: input 'data' of stage 'double' needs source.data, but the DAG has "
+            "no stage instance 'source'; add a 'source' entry") in msg
+
+
+def test_missing_output_of_producer(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  double: {inputs: {data: source.dta}}\n")
+    assert "stages.double.inputs.data: stage 'source' has no output 'dta'" in msg
+    assert "did you mean 'data'?" in msg
+
+
+def test_missing_mesh_file(env):
+    msg = _err(env, "name: t\nstages_package: tests.engine.stages\nmeshes:\n"
+               "  - {id: a, path: nothere.obj}\nstages:\n  source: {}\n")
+    assert ":4: meshes[0].path: mesh file not found:" in msg
+    assert "relative to the DAG file" in msg
+
+
+def test_glob_without_matches_and_duplicate_ids(env):
+    msg = _err(env, "name: t\nstages_package: tests.engine.stages\nmeshes:\n"
+               "  - glob: 'none/*.obj'\nstages:\n  source: {}\n")
+    assert "meshes[0].glob: pattern" in msg and "matched no files" in msg
+    msg = _err(env, HEAD + "  - {id: a, path: b.txt}\nstages:\n  source: {}\n")
+    assert "duplicate mesh id 'a'" in msg
+
+
+def test_yaml_syntax_and_structure(env):
+    msg = _err(env, "name: t\nmeshes: [\nstages: {}\n")
+    assert "not valid YAML" in msg
+    msg = _err(env, "name: t\nmeshes: [a.txt]\n")
+    assert "missing required key 'stages'" in msg
+    msg = _err(env, HEAD + "stages:\n  source: {}\nstagse: {}\n")
+    assert "stagse: unknown key in a DAG file; did you mean 'stages'?" in msg
+
+
+def test_unknown_input_name_and_entry_key(env):
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  double: {inputs: {dat: source.data}}\n")
+    assert "stage 'double' has no input 'dat'; did you mean 'data'?" in msg
+    msg = _err(env, HEAD + "stages:\n  source: {}\n  double: {param: {factor: 2}}\n")
+    assert "stages.double.param: unknown key in stage entry 'double'; did you mean 'params'?" \
+        in msg
+
+
+def test_per_mesh_override_of_unknown_instance(env):
+    msg = _err(env, "name: t\nstages_package: tests.engine.stages\nmeshes:\n"
+               "  - {id: a, path: a.txt, params: {doubel: {factor: 2}}}\n"
+               "stages:\n  source: {}\n  double: {}\n")
+    assert "meshes[0].params.doubel: no stage instance 'doubel' in this DAG; did you mean " \
+           "'double'?" in msg
+
+
+def test_cli_prints_error_line_and_exits_2(env):
+    env.write(HEAD + "stages:\n  source: {}\n  dubble: {}\n")
+    proc = env.gloss("run", "dag.yaml")
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("gloss: error: ")
+    assert "did you mean 'double'?" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,156 @@
+"""Crash safety, resumable scratch, concurrency, corruption, keep-going, secrets (tests 5-7, 9)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+from pipeline.store import Store
+
+STEPS = """
+name: s
+stages_package: tests.engine.stages
+meshes: [{id: a, path: a.txt}]
+stages:
+  source: {}
+  steps: {params: {steps: 10}}
+"""
+
+
+def _manifests(store: Store, stage: str) -> list[dict]:
+    return [m for k in store.all_manifest_keys() if (m := store.read_manifest(k))["stage"] == stage]
+
+
+def test_killed_stage_leaves_no_manifest_and_next_run_recomputes(env):
+    env.write(STEPS)
+    proc = env.gloss("run", "dag.yaml", "--executor", "inline", env={"GLOSS_TEST_KILL_AT": "4"})
+    assert proc.returncode != 0
+    assert _manifests(env.store, "steps") == []
+    assert len(_manifests(env.store, "source")) == 1  # what finished before the kill stays
+    proc = env.gloss("run", "dag.yaml", "--executor", "inline", check=True)
+    assert "ran=1 restored=1 failed=0" in proc.stdout
+    assert len(_manifests(env.store, "steps")) == 1
+
+
+def test_killed_worker_in_pool_is_reported_with_log_and_nothing_published(env):
+    env.write(STEPS)
+    proc = env.gloss("run", "dag.yaml", "--executor", "local", "--jobs", "1",
+                     env={"GLOSS_TEST_KILL_AT": "2"})
+    assert proc.returncode == 1
+    assert "FAILED stage 'steps' mesh 'a'" in proc.stderr
+    assert "died" in proc.stderr and "log:" in proc.stderr
+    assert "ran=1 restored=0 failed=1" in proc.stdout
+    assert _manifests(env.store, "steps") == []
+
+
+def test_killed_run_resumes_from_scratch_and_equals_uninterrupted(env, tmp_path):
+    env.write(STEPS)
+    env.gloss("run", "dag.yaml", "--executor", "inline", env={"GLOSS_TEST_KILL_AT": "6"})
+    scratch = list((env.store.root / "scratch").iterdir())
+    assert len(scratch) == 1
+    assert json.loads((scratch[0] / "ckpt.json").read_text())["step"] == 6
+    env.gloss("run", "dag.yaml", "--executor", "inline", check=True)
+    (run,) = _manifests(env.store, "steps")
+    log = (env.store.root / run["log"]).read_text()
+    assert "starting at step 6" in log
+    assert not (env.store.root / "scratch" / run["key"]).exists()  # removed once published
+    resumed = env.store.output_path(run["outputs"]["result"]).read_text()
+    fresh = Store(tmp_path / "fresh")
+    env.gloss("run", "dag.yaml", "--executor", "inline", store=fresh.root, check=True)
+    (run2,) = _manifests(fresh, "steps")
+    assert run2["key"] == run["key"]
+    assert run2["outputs"]["result"]["digest"] == run["outputs"]["result"]["digest"]
+    assert fresh.output_path(run2["outputs"]["result"]).read_text() == resumed
+
+
+def test_two_concurrent_runs_compute_each_key_once(env):
+    env.write(STEPS.replace("steps: 10", "steps: 8"))
+    argv, full_env = env.command("run", "dag.yaml", "--executor", "local", "--jobs", "1",
+                                 env={"GLOSS_TEST_SLEEP": "0.1"})
+    procs = [subprocess.Popen(argv, cwd=env.root, env=full_env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    lines = sorted(o[0].strip().splitlines()[-1] for o in outs)
+    # Each key once: the two runs together computed 2 runs, the rest was restored.
+    ran = sum(int(line.split()[0].split("=")[1]) for line in lines)
+    assert ran == 2, lines
+    assert len(env.store.all_manifest_keys()) == 2
+    assert env.store.verify() == []
+
+
+def test_flipped_byte_is_detected_and_recomputed(env):
+    first = {n.id: n for n in env.run().nodes}
+    record = first["double@a"].outputs["data"]
+    blob = env.store.blob_path(record["digest"])
+    blob.chmod(0o644)
+    data = bytearray(blob.read_bytes())
+    data[0] ^= 0xFF
+    time.sleep(0.01)
+    blob.write_bytes(bytes(data))
+    assert env.store.verify() == [record["digest"]]
+    summary = env.run()
+    assert env.ran(summary) == {"double@a"}
+    assert env.store.output_path(record).read_text() == "alphaalpha"
+    assert env.store.verify() == []
+
+
+def test_verify_cli_reports_and_repairs(env):
+    env.run()
+    (blob,) = [p for p in (env.store.root / "blobs").glob("*/*") if p.read_bytes() == b"alpha"]
+    blob.chmod(0o644)
+    blob.write_bytes(b"alphb")
+    assert env.gloss("verify").returncode == 1
+    assert env.gloss("verify", "--repair").returncode == 1
+    assert env.gloss("verify").returncode == 0
+    assert env.ran(env.run()) == {"source@a"}
+
+
+def test_failure_reports_stage_mesh_and_log_and_keep_going(env):
+    env.write("""
+        name: f
+        stages_package: tests.engine.stages
+        meshes: [{id: a, path: a.txt}, {id: b, path: b.txt}]
+        stages:
+          source: {}
+          fail: {params: {fail_for: [a]}}
+    """)
+    proc = env.gloss("run", "dag.yaml", "--executor", "inline", "--stop-on-failure")
+    assert proc.returncode == 1
+    assert "FAILED stage 'fail' mesh 'a': RuntimeError: asked to fail for a" in proc.stderr
+    log = proc.stderr.split("log: ")[1].split()[0]
+    assert "asked to fail for a" in Path(log).read_text()
+    assert "not_run=" in proc.stdout
+    proc = env.gloss("run", "dag.yaml", "--executor", "inline", "--keep-going")
+    assert proc.returncode == 1
+    assert "ran=1 restored=2 failed=1" in proc.stdout
+    assert "ran fail@b" in proc.stderr and "mesh 'b'" not in proc.stderr
+    ok = [m for m in _manifests(env.store, "fail")]
+    assert [m["mesh"] for m in ok] == ["b"]
+
+
+def test_secret_value_never_stored_or_logged(env, monkeypatch):
+    env.write("""
+        name: sec
+        stages_package: tests.engine.stages
+        meshes: [{id: a, path: a.txt}]
+        stages:
+          source: {}
+          secretive: {}
+    """)
+    monkeypatch.setenv("GLOSS_TEST_KEY", "sk-very-secret-123")
+    summary = env.run()
+    assert summary.ok
+    for path in env.store.root.rglob("*"):
+        if path.is_file():
+            assert b"sk-very-secret-123" not in path.read_bytes(), path
+    (run,) = _manifests(env.store, "secretive")
+    assert run["fields"]["params"] == {"api_key_env": "GLOSS_TEST_KEY"}
+    assert "calling the service with key ***" in (env.store.root / run["log"]).read_text()
+    monkeypatch.delenv("GLOSS_TEST_KEY")
+    env.store.manifest_path(run["key"]).unlink()
+    failed = env.run()
+    (node,) = [n for n in failed.nodes if n.state == "failed"]
+    assert "GLOSS_TEST_KEY" in node.error and "not set" in node.error
