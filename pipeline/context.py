@@ -6,6 +6,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -16,6 +17,10 @@ if TYPE_CHECKING:
 
 
 P = TypeVar("P")
+T = TypeVar("T")
+
+# What `Context.warm` keeps alive for the life of the worker process.
+_warm: dict[str, Any] = {}
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,15 @@ class Context(Generic[P]):
 
     def progress(self, total: int, desc: str = "") -> Progress:
         return Progress(self._progress_path, self.log, total, desc or "progress")
+
+    def warm(self, name: str, factory: Callable[[], T]) -> T:
+        """An object kept for the life of this worker process, built by `factory` once: a loaded
+        model reused across meshes. `name` must identify what the factory builds (e.g. include
+        the weights' path and digest); the object must not carry per-run state."""
+        if name not in _warm:
+            self.log.info("loading %s", name)
+            _warm[name] = factory()
+        return _warm[name]
 
     def secret(self, field_name: str) -> str:
         """The value of the environment variable a SecretEnv parameter names."""

@@ -102,7 +102,8 @@ class Runner:
             meshes=self.dag.meshes if stage.scope == "all_meshes" else [],
             inputs=paths, manifest_inputs=entries, fields=node.fields,
             code_modules=self.keys.code(stage.module).modules, seed=node.fields["seed"],
-            cpus=stage.resources.cpus, force=node.instance.name in self.force,
+            cpus=stage.resources.cpus, gpus=stage.resources.gpus, warm=stage.warm,
+            force=node.instance.name in self.force,
             pinned=self.pinned, echo_log=self.echo_log,
             sys_path=[str(self.dag.project_root)],
         )

@@ -113,6 +113,7 @@ class Stage:
     resources: Resources = field(default_factory=Resources)
     version: str = ""
     module: str = ""
+    warm: bool = False
 
     @property
     def doc(self) -> str:
@@ -131,8 +132,13 @@ def stage(
     resources: Resources | None = None,
     version: str = "",
     name: str | None = None,
+    warm: bool = False,
 ) -> Callable[[Callable[..., None]], Stage]:
-    """Declare a stage; see the module docstring. `version` forces invalidation when bumped."""
+    """Declare a stage; see the module docstring. `version` forces invalidation when bumped.
+
+    warm=True marks a stage that loads something big (a model) through `ctx.warm`: executors
+    keep it in a long-lived worker (a Ray actor under the Ray executor) across meshes.
+    """
     if scope not in ("per_mesh", "all_meshes"):
         raise ValueError(f"scope must be 'per_mesh' or 'all_meshes', got {scope!r}")
     if not (isinstance(params, type) and issubclass(params, Params)):
@@ -154,6 +160,7 @@ def stage(
             resources=resources or Resources(),
             version=version,
             module=fn.__module__,
+            warm=warm,
         )
 
     return wrap

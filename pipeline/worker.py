@@ -48,6 +48,8 @@ class RunSpec:
     code_modules: dict[str, str]
     seed: int
     cpus: int = 1
+    gpus: int = 0
+    warm: bool = False
     force: bool = False
     pinned: bool = False
     echo_log: bool = False
