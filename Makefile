@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,sd,ray]'
+	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm]'
 	npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10
 	touch $(STAMP)
 
