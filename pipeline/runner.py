@@ -276,9 +276,9 @@ class Runner:
                 changed = True
             elif not fresh_views:
                 continue
-            for name, record in node.outputs.items():
-                self.store.update_view(self.dag.name, node.mesh_id, node.instance.name, name,
-                                       record)
+            for record in node.outputs.values():
+                self.store.update_view(self.dag.name, node.mesh_id, node.instance.name,
+                                       record["file"].rstrip("/"), record)
         if changed or "file" not in self.state:
             self.state["file"] = str(self.dag.path)
             self.store.write_dag_state(self.dag.name, self.state)
@@ -286,4 +286,4 @@ class Runner:
     def outputs_of(self, node: Node) -> dict[str, Any]:
         """Readable view paths of a node's outputs."""
         base = self.store.root / "views" / self.dag.name / node.mesh_id / node.instance.name
-        return {name: base / name for name in (node.outputs or {})}
+        return {name: base / r["file"].rstrip("/") for name, r in (node.outputs or {}).items()}

@@ -12,7 +12,8 @@ Layout under the store root (default `artifacts/`)::
     tmp/                          work folders of runs in progress (same filesystem: renames)
     locks/<key>.lock              per-key locks (see locks.py)
     dags/<name>.json              the latest run of every (stage instance, mesh) of a DAG
-    views/<dag>/<mesh>/<instance>/<output>   readable links into outputs/
+    views/<dag>/<mesh>/<instance>/<file>     readable links into outputs/, named as the stage
+                                             names the output's file or folder
     pins.json                     keys kept by `gc` whatever DAGs reference
     cache/stat.json               digests of external files by (inode, size, mtime)
 

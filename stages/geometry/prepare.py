@@ -181,6 +181,8 @@ class PreparedMesh:
     texture      : (H, W, 3) float32 linear ground-truth albedo in the working atlas, or None
     up_axis, meters_per_unit : the source file's, for export
     report       : JSON-ready dict of what was found (see `prepare_mesh`)
+    texture_size : side T of the (T, T) textures later stages make for this mesh (generated
+                   views' textures, partial textures, completions)
     """
 
     mesh: Mesh
@@ -193,6 +195,7 @@ class PreparedMesh:
     up_axis: str
     meters_per_unit: float
     report: dict
+    texture_size: int = 1024
 
     @cached_property
     def face_tile(self) -> np.ndarray:
@@ -240,12 +243,14 @@ def check_source(source: SourceMesh) -> None:
 def prepare_mesh(
     source: SourceMesh,
     *,
+    texture_size: int = 1024,
     atlas_size: int = 2048,
     raster_resolution: int = 512,
     unwrap_time_limit_s: float = 120.0,
 ) -> PreparedMesh:
     """Check, normalise and lay out the UVs of a mesh (the module docstring gives the policy).
 
+    texture_size      : side of the textures later stages make for this mesh (recorded)
     atlas_size        : side in texels of a composited multi-tile atlas (a single tile keeps its
                         own texture, unresampled)
     raster_resolution : UV raster side for the coverage and overlap figures of the report
@@ -337,6 +342,7 @@ def prepare_mesh(
         source.up_axis,
         float(source.meters_per_unit),
         report,
+        int(texture_size),
     )
 
 

@@ -51,6 +51,7 @@ def save_prepared(path_dir: str | os.PathLike, prepared: PreparedMesh) -> None:
         "version": VERSION,
         "up_axis": prepared.up_axis,
         "meters_per_unit": prepared.meters_per_unit,
+        "texture_size": prepared.texture_size,
         "parts": [{"material": p.material, "unwrapped": p.unwrapped} for p in prepared.parts],
         "tiles": [
             {
@@ -126,6 +127,7 @@ def load_prepared(path_dir: str | os.PathLike) -> PreparedMesh:
         metadata["up_axis"],
         metadata["meters_per_unit"],
         json.loads((folder / "report.json").read_text()),
+        metadata["texture_size"],
     )
 
 

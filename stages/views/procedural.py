@@ -290,9 +290,11 @@ def albedo_at(
     return np.clip(colour, 0.0, 1.0).astype(np.float32)
 
 
-def draw_lighting(rng: np.random.Generator, toward: np.ndarray | None = None) -> Lighting:
+def draw_lighting(
+    rng: np.random.Generator, toward: np.ndarray | None = None, specular_probability: float = 0.5
+) -> Lighting:
     """Draw a lighting: a key light, 0-2 fill lights, an ambient term, a sky-to-ground SH
-    environment and, half the time, a specular term.
+    environment and, with `specular_probability`, a specular term.
 
     toward : optional (3,) direction from the object to the camera (working frame); the key
              light is then drawn within 60 degrees of it, like a studio key light, so the
@@ -316,7 +318,7 @@ def draw_lighting(rng: np.random.Generator, toward: np.ndarray | None = None) ->
     sh[1] = sky * rng.uniform(0.0, 0.8) / 0.488603  # brighter above (Y1-1 is y)
     sh[4:] = sky * rng.uniform(-0.1, 0.1, (5, 1)) / 0.5  # mild quadratic variation
 
-    specular = float(rng.uniform(0.05, 0.4)) if rng.random() < 0.5 else 0.0
+    specular = float(rng.uniform(0.05, 0.4)) if rng.random() < specular_probability else 0.0
     return normalise_lighting(
         Lighting(
             ambient=ambient.astype(np.float32),

@@ -56,7 +56,7 @@ def test_explain_reports_code_change_by_file(env, tmp_path):
 
 def test_lineage_walks_back_to_the_mesh_file(env):
     env.run()
-    view = env.store.root / "views" / "t" / "a" / "tail" / "out"
+    view = env.store.root / "views" / "t" / "a" / "tail" / "out.txt"
     proc = env.gloss("lineage", str(view))
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
