@@ -13,4 +13,5 @@ stages:
   generate_views: {}
   delight: {}
   backproject: {}
+  build_patches: {params: {patches_per_view: 16}}
   export: {}

@@ -231,3 +231,21 @@ def _wrap_filter(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     out = cv2.filter2D(padded, -1, kernel, borderType=cv2.BORDER_CONSTANT)
     out = out[pad:-pad, pad:-pad]
     return out.reshape(image.shape)
+
+
+def pad_gutters(texture: np.ndarray, alpha: np.ndarray, mapped: np.ndarray, pixels: int = 2
+                ) -> DilatedTexture:
+    """Grow a partial texture into the unmapped texels around UV islands only, so bilinear
+    lookups at island borders (UV seams) read known values; mapped texels that are unknown stay
+    unknown.
+
+    texture : (T, T, C) float partial texture
+    alpha   : (T, T) float or bool known-mask
+    mapped  : (T, T) bool, texels some face covers (`UVRaster.mask`)
+    returns DilatedTexture (texture, alpha) with alpha 1 on the padded gutter texels
+    """
+    known = np.asarray(alpha) > 0
+    grown = dilate(texture, known.astype(np.float32), pixels)
+    gutter = (grown.alpha > 0) & ~np.asarray(mapped, dtype=bool)
+    out = np.where(gutter[..., None] if np.ndim(texture) == 3 else gutter, grown.texture, texture)
+    return DilatedTexture(out.astype(np.float32), (known | gutter).astype(np.float32))

@@ -1,0 +1,120 @@
+"""Build the patch dataset: local renders of each training view's partial texture.
+
+For each train and eval view (test views are kept for completion and evaluation), local cameras
+are sampled as in the paper — a face by that view's face weights, a point in it, up towards a
+random corner, a distance along the normal and a field of view from ranges — and rendered into
+patches of albedo, known-alpha, camera-frame normals and positions relative to the centre pixel.
+Cameras whose patch is mostly unknown are rejected and drawn again. Written as one WebDataset
+shard per view (format: stages/dataset/shards.py and the README), with a contact sheet.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from pipeline import Context, Params, stage
+
+
+class BuildPatchesParams(Params):
+    patch_size: int = Field(64, ge=16, le=512, description="patch side in pixels (paper: 256)")
+    patches_per_view: int = Field(64, ge=1, description="patches kept per view")
+    distance: tuple[float, float] = Field((0.15, 0.35), description="camera distance along the "
+                                          "normal, unit-cube units (low, high)")
+    fov: tuple[float, float] = Field((0.4, 0.8), description="field of view, radians (low, "
+                                     "high); the paper's evaluation uses 0.4-0.8")
+    min_known: float = Field(0.3, ge=0.0, le=1.0, description="least known fraction of a "
+                             "patch's covered pixels")
+    reference_size: int = Field(64, ge=8, le=512, description="side of the downsampled "
+                                "reference view")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> BuildPatchesParams:
+        for name in ("distance", "fov"):
+            low, high = getattr(self, name)
+            if not 0 < low <= high:
+                raise ValueError(f"{name} must satisfy 0 < low <= high, got {(low, high)}")
+        return self
+
+
+@stage(
+    inputs={"mesh": "prepare_mesh.mesh", "partial_textures": "backproject.partial_textures",
+            "delit_views": "delight.delit_views", "split": "sample_cameras.split"},
+    outputs={"patch_shards": "patch_shards/", "contact_sheet": "contact_sheet.png"},
+    params=BuildPatchesParams,
+)
+def build_patches(ctx: Context[BuildPatchesParams]) -> None:
+    import cv2
+    import numpy as np
+
+    from stages.dataset.shards import write_index, write_view_shard
+    from stages.figures import contact_sheet, save_png
+    from stages.geometry.patches import render_patches
+    from stages.geometry.raycast import RayCaster
+    from stages.geometry.sampling import sample_local_cameras
+    from stages.geometry.uvraster import pad_gutters, rasterize_uv
+    from stages.io.artifacts import index_views, read_split
+    from stages.io.images import read_image
+    from stages.io.mesh_artifact import load_prepared
+
+    p = ctx.params
+    prepared = load_prepared(ctx.inputs["mesh"])
+    mesh = prepared.mesh
+    caster = RayCaster(mesh)
+    mapped = rasterize_uv(mesh, prepared.texture_size).mask
+    partial, delit = ctx.inputs["partial_textures"], ctx.inputs["delit_views"]
+    available = set(index_views(partial))
+    split = read_split(ctx.inputs["split"])
+    splits, tiles = {}, []
+    work = [(s, v) for s in ("train", "eval") for v in split[s] if v in available]
+    progress = ctx.progress(len(work), "views")
+    for name in ("train", "eval"):
+        splits[name] = []
+        for view in (v for s, v in work if s == name):
+            # 1. The view's partial texture (padded across UV seams), alpha and face weights.
+            texture, alpha = pad_gutters(read_image(partial / view / "texture.png")[..., :3],
+                                         read_image(partial / view / "alpha.png", srgb=False)[
+                                             ..., 0], mapped)
+            weights = np.load(partial / view / "face_weights.npy")
+            # 2. Local cameras inside the known region, rendered; mostly-unknown ones redrawn.
+            kept, metas = [], []
+            for _attempt in range(8):
+                need = p.patches_per_view - len(metas)
+                if need <= 0 or weights.sum() <= 0:
+                    break
+                cams = sample_local_cameras(mesh, weights, 2 * need, ctx.rng, p.distance, p.fov,
+                                            p.patch_size)
+                patches = render_patches(mesh, caster, cams.cameras, texture, alpha)
+                covered = patches.coverage.sum(axis=(1, 2))
+                good = patches.known.sum(axis=(1, 2)) >= p.min_known * np.maximum(covered, 1)
+                for i in np.flatnonzero(good & (covered > 0))[:need]:
+                    kept.append({f: getattr(patches, f)[i] for f in
+                                 ("albedo", "known", "coverage", "normals", "positions")})
+                    metas.append({"camera": cams.cameras[i].to_dict(),
+                                  "face": int(cams.faces[i]),
+                                  "point": cams.points[i].tolist(),
+                                  "distance": float(cams.distances[i]),
+                                  "fov": float(cams.fov_y[i])})
+            progress.advance()
+            if not metas:
+                ctx.log.warning("%s: no patch reached min_known=%.2f; view skipped", view,
+                                p.min_known)
+                continue
+            stacked = {f: np.stack([k[f] for k in kept]) for f in kept[0]}
+            stacked["albedo"] *= stacked["known"][..., None]
+            # 3. The reference view, downsampled, and the shard.
+            view_albedo = read_image(delit / view / "albedo.png")[..., :3]
+            reference = cv2.resize(view_albedo, (p.reference_size,) * 2,
+                                   interpolation=cv2.INTER_AREA)
+            shard = f"{name}/{view}.tar"
+            (ctx.outputs["patch_shards"] / name).mkdir(exist_ok=True)
+            count = write_view_shard(ctx.outputs["patch_shards"] / shard, view, stacked, metas,
+                                     reference)
+            splits[name].append({"view": view, "shard": shard, "count": count})
+            for i in range(min(4, count)):
+                tiles += [stacked["albedo"][i], stacked["known"][i] > 0, stacked["normals"][i]]
+    if not splits["train"]:
+        raise RuntimeError("no training patches: check the partial textures and min_known")
+    write_index(ctx.outputs["patch_shards"], splits, p.patch_size, p.reference_size)
+    save_png(ctx.outputs["contact_sheet"], contact_sheet(tiles, cols=12, tile=96))
+    ctx.log.info("%d train and %d eval patches", sum(e["count"] for e in splits["train"]),
+                 sum(e["count"] for e in splits["eval"]))

@@ -1,0 +1,113 @@
+"""The data-generation stages on the smoke mesh: views, ground truth, de-lighting, partial
+textures and patch shards (issue 4's tests)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from stages.dataset.shards import PatchShards
+from stages.io.artifacts import read_cameras, read_split
+from stages.io.images import read_image
+from stages.io.mesh_artifact import load_prepared
+
+from .conftest import run_smoke
+
+
+def test_every_view_has_ground_truth_and_delighting_beats_the_lit_image(smoke_data):
+    views = smoke_data.path("generate_views", "views")
+    index = json.loads((views / "index.json").read_text())
+    assert index["ground_truth"] and len(index["views"]) >= 6
+    gt = smoke_data.path("generate_views", "ground_truth")
+    delit = smoke_data.path("delight", "delit_views")
+    controls = smoke_data.path("render_controls", "controls")
+    lit_err, delit_err = [], []
+    for view in index["views"]:
+        texture = read_image(gt / view / "texture.png")
+        assert texture.shape == (256, 256, 3) and texture.max() > 0.05
+        albedo = read_image(views / view / "albedo.png")[..., :3]
+        lit = read_image(views / view / "image.png")[..., :3]
+        mask = read_image(controls / view / "mask.png", srgb=False)[..., 0] > 0.5
+        est = read_image(delit / view / "albedo.png")[..., :3]
+        lit_err.append(np.abs(lit - albedo)[mask].mean())
+        delit_err.append(np.abs(est - albedo)[mask].mean())
+    # De-lighting removes most of the shading error on the procedural views.
+    assert np.mean(delit_err) < np.mean(lit_err) / 2, (delit_err, lit_err)
+
+
+def test_partial_textures_cover_the_views_and_weights_are_normalised(smoke_data):
+    partial = smoke_data.path("backproject", "partial_textures")
+    index = json.loads((partial / "index.json").read_text())
+    prepared = load_prepared(smoke_data.path("prepare_mesh", "mesh"))
+    gt = smoke_data.path("generate_views", "ground_truth")
+    for view in index["views"]:
+        alpha = read_image(partial / view / "alpha.png", srgb=False)[..., 0] > 0.5
+        assert 0.05 < alpha.mean() < 0.6
+        weights = np.load(partial / view / "face_weights.npy")
+        assert weights.shape == (len(prepared.mesh.faces),)
+        assert abs(weights.sum() - 1) < 1e-4 and weights.min() >= 0
+        # The back-projected de-lit albedo is close to the view's ground-truth texture.
+        texture = read_image(partial / view / "texture.png")
+        truth = read_image(gt / view / "texture.png")
+        assert np.abs(texture - truth)[alpha].mean() < 0.08
+
+
+def test_shards_are_readable_with_the_documented_shapes_and_frames(smoke_data):
+    shards = PatchShards(smoke_data.path("build_patches", "patch_shards"))
+    split = read_split(smoke_data.path("sample_cameras", "split"))
+    train = shards.views("train")
+    assert {e["view"] for e in train} <= set(split["train"]) and len(train) >= 4
+    assert not {e["view"] for e in shards.views("eval")} & set(split["test"])
+    view = shards.load_view(train[0]["shard"])
+    n = train[0]["count"]
+    assert view.albedo.shape == (n, 64, 64, 3) and view.known.shape == (n, 64, 64)
+    assert view.normals.shape == view.positions.shape == (n, 64, 64, 3)
+    assert view.reference.shape == (64, 64, 3)
+    assert set(np.unique(view.known)) <= {0.0, 1.0} and (view.known <= view.coverage).all()
+    assert (view.albedo[view.known == 0] == 0).all()
+    # Centre pixel: normal faces the camera, relative position is zero.
+    centre = view.coverage[:, 32, 32] > 0
+    assert centre.mean() > 0.8
+    # (the camera sits on the interpolated normal at the sampled point; pixel (32, 32) is half a
+    # pixel off that axis, so on the urchin's curved spines it deviates by a little)
+    deviation = np.linalg.norm(view.normals[centre, 32, 32] - [0, 0, 1], axis=1)
+    assert np.median(deviation) < 0.01 and deviation.max() < 0.1
+    assert np.abs(view.positions[centre, 32, 32]).max() < 1e-3
+    norms = np.linalg.norm(view.normals[view.coverage > 0], axis=-1)
+    assert np.allclose(norms, 1, atol=2e-3)  # float16 storage
+    known = view.known.sum(axis=(1, 2)) / np.maximum(view.coverage.sum(axis=(1, 2)), 1)
+    assert known.min() >= 0.3  # min_known
+
+
+def test_a_batch_comes_from_one_view_and_depends_on_seed_and_step_only(smoke_data):
+    folder = smoke_data.path("build_patches", "patch_shards")
+    shards = PatchShards(folder)
+    for step in range(20):
+        shard, picks = shards.choose("train", seed=7, step=step, size=8)
+        assert shard.startswith("train/") and len(picks) == 8
+    a = shards.batch("train", 7, 3, 8)
+    b = PatchShards(folder).batch("train", 7, 3, 8)
+    assert a.albedo.shape == (8, 3, 64, 64)
+    assert all(np.array_equal(getattr(a, f), getattr(b, f))
+               for f in ("albedo", "known", "normals", "positions", "reference"))
+    assert {shards.choose("train", 7, s, 8)[0] for s in range(40)} != 1  # several views used
+
+
+def test_same_seed_gives_identical_bytes(smoke_data, tmp_path):
+    again = run_smoke(tmp_path / "again", ["build_patches"])
+    for instance, output in [("generate_views", "views"), ("generate_views", "ground_truth"),
+                             ("delight", "delit_views"), ("backproject", "partial_textures"),
+                             ("build_patches", "patch_shards")]:
+        assert (again.nodes[instance].outputs[output]["digest"]
+                == smoke_data.nodes[instance].outputs[output]["digest"]), instance
+
+
+def test_cameras_and_split(smoke_data):
+    cameras = read_cameras(smoke_data.path("sample_cameras", "cameras"))
+    split = read_split(smoke_data.path("sample_cameras", "split"))
+    assert len(cameras) == 8
+    assert sorted(split["train"] + split["eval"] + split["test"]) == sorted(cameras)
+    assert len(split["test"]) == 1 and len(split["eval"]) == 1
+    for cam in cameras.values():
+        assert abs(np.linalg.norm(cam.position) - np.sqrt(3) / 2 / np.sin(cam.fov_y / 2)) < 1e-9
