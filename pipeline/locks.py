@@ -1,10 +1,12 @@
 """Per-key locks that hold across processes and across machines sharing one filesystem (NFS).
 
 A lock is a file created with O_CREAT | O_EXCL (atomic on local filesystems and NFSv3+), holding
-its owner (host, pid, process start time, a random token). The holder touches it every
-HEARTBEAT seconds. A lock is stale when its holder is known dead (same host, pid gone or reused)
-or, from another host, when its heartbeat is older than STALE_AFTER. Stale locks are broken under
-a short-lived break lock so two breakers cannot remove a fresh lock by mistake.
+its owner (host, pid namespace, pid, process start time, a random token). The holder touches it
+every HEARTBEAT seconds. A lock is stale when its holder is known dead (same host and pid
+namespace, pid gone or reused) or, from elsewhere, when its heartbeat is older than STALE_AFTER.
+Containers (Ray nodes, say) can share a host name without sharing pids: the pid namespace and
+boot id tell them apart. Stale locks are broken under a short-lived break lock so two breakers
+cannot remove a fresh lock by mistake.
 """
 
 from __future__ import annotations
@@ -21,6 +23,19 @@ from pathlib import Path
 HEARTBEAT = 5.0
 STALE_AFTER = 60.0
 HOST = socket.gethostname()
+
+
+def _pid_namespace() -> str:
+    """This machine's boot id and this process's pid namespace ('' where unknown): pids of two
+    processes are comparable only when both match."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        return f"{boot}/{os.readlink('/proc/self/ns/pid')}"
+    except OSError:
+        return ""
+
+
+PID_NAMESPACE = _pid_namespace()
 
 
 def _process_start(pid: int) -> str:
@@ -88,7 +103,8 @@ class FileLock:
 
     def _owner(self) -> dict:
         pid = os.getpid()
-        return {"host": HOST, "pid": pid, "start": _process_start(pid), "token": self.token}
+        return {"host": HOST, "pidns": PID_NAMESPACE, "pid": pid, "start": _process_start(pid),
+                "token": self.token}
 
     def try_acquire(self) -> bool:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -133,7 +149,7 @@ class FileLock:
                 return time.time() - self.path.stat().st_mtime > STALE_AFTER
             except FileNotFoundError:
                 return False
-        if owner.get("host") == HOST:
+        if owner.get("host") == HOST and owner.get("pidns", PID_NAMESPACE) == PID_NAMESPACE:
             return not _alive(int(owner.get("pid", -1)), owner.get("start", ""))
         return time.time() - st.st_mtime > STALE_AFTER
 
