@@ -14,4 +14,5 @@ stages:
   delight: {}
   backproject: {}
   build_patches: {params: {patches_per_view: 16}}
+  train: {params: {steps: 60, eval_every: 30, checkpoint_every: 30, eval_batches: 2}}
   export: {}

@@ -190,3 +190,44 @@ def _versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             continue
     return versions
+
+
+MODEL_WEIGHTS, MODEL_CONFIG = "model.safetensors", "config.json"
+
+
+def save_model(folder: str | Path, *, model: torch.nn.Module, config: ModelConfig,
+               info: dict[str, Any]) -> None:
+    """Write a trained model (the train stage's `model` artifact): its weights (trainable ones;
+    frozen parts such as SD's VAE come from their own folder) and config.json = {"config",
+    **info} with the training settings, step and seed."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    frozen = _frozen_names(model)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()
+               if k not in frozen}
+    _write_atomic(folder / MODEL_WEIGHTS, lambda p: save_file(tensors, str(p)))
+    meta = {"config": config.to_dict(), **info}
+    _write_atomic(folder / MODEL_CONFIG,
+                  lambda p: p.write_text(json.dumps(meta, indent=1, sort_keys=True)))
+
+
+def load_model(folder: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
+    """The model of a `model` artifact, in eval mode on `device`."""
+    from safetensors.torch import load_file
+
+    from stages.model.training import build_model
+
+    folder = Path(folder)
+    if not (folder / MODEL_CONFIG).is_file() or not (folder / MODEL_WEIGHTS).is_file():
+        raise FileNotFoundError(f"{folder} is not a trained model (needs {MODEL_WEIGHTS} and "
+                                f"{MODEL_CONFIG}): run the train stage")
+    meta = json.loads((folder / MODEL_CONFIG).read_text())
+    model = build_model(ModelConfig.from_dict(meta["config"]))
+    missing, unexpected = model.load_state_dict(load_file(str(folder / MODEL_WEIGHTS)),
+                                                strict=False)
+    missing = [k for k in missing if k not in _frozen_names(model)]
+    if missing or unexpected:
+        raise ValueError(f"{folder / MODEL_WEIGHTS} does not fit its config ({len(missing)} "
+                         f"missing, {len(unexpected)} unexpected tensors): re-run train")
+    return model.to(device).eval()

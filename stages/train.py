@@ -1,0 +1,165 @@
+"""Train the patch-inpainting model G_M on one mesh's patch shards (paper 3.3-3.4, appendix C).
+
+A nanoGPT-style loop: each step draws one view's batch, per-patch timesteps, training masks and
+noise from a generator that is a function of (seed, step) only; the v-loss covers known pixels
+(masks min-pooled to the diffusion resolution) plus an image-space loss near t = 0. Checkpoints
+go to the run's scratch folder, so a killed `gloss run` resumes where it stopped and ends with
+the same weights as an uninterrupted run. Validation runs on the eval split with raw and EMA
+weights. Outputs: the EMA model, and a report (loss curves, a sample grid, metrics).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from pipeline import Context, ExternalPath, Params, Resources, stage
+
+
+class TrainParams(Params):
+    # optimisation (paper: AdamW 1e-4, EMA 0.999, batch 8 with attention across the batch)
+    steps: int = Field(2000, ge=1, description="optimisation steps")
+    batch_size: int = Field(8, ge=1, description="patches per batch, all from one view")
+    lr: float = Field(1e-4, gt=0, description="AdamW learning rate")
+    weight_decay: float = Field(0.01, ge=0, description="AdamW weight decay")
+    ema_decay: float = Field(0.999, ge=0, lt=1, description="EMA decay after its warm-up")
+    grad_clip: float = Field(1.0, gt=0, description="max global gradient norm")
+    image_loss_weight: float = Field(1.0, ge=0, description="weight of the image-space loss")
+    image_loss_max_t: int = Field(10, ge=1, description="image loss on patches with t below")
+    lpips_weights: ExternalPath | None = Field(None, description="LPIPS safetensors (else a "
+                                               "structural loss that needs no weights)")
+    mask_full: float = Field(0.25, ge=0, description="share of fully hidden training masks")
+    mask_irregular: float = Field(0.6, ge=0, description="share of irregular stroke/box masks")
+    mask_none: float = Field(0.15, ge=0, description="share of patches with nothing hidden")
+    # model (ablations: attention per_patch, geometry false)
+    backbone: Literal["unet", "sd"] = "unet"
+    sd_path: ExternalPath | None = Field(None, description="sd: local SD 2.1 unCLIP folder")
+    channels: tuple[int, ...] = Field((32, 64, 96, 128), description="unet: width per level")
+    attention_resolutions: tuple[int, ...] = Field((16, 8), description="levels with attention")
+    attention: Literal["batch", "per_patch"] = "batch"
+    attention_group: int = Field(0, ge=0, description="patches per attention group; 0: all")
+    geometry: bool = Field(True, description="condition on normals and positions")
+    # run
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    precision: Literal["fp32", "bf16"] = "fp32"
+    checkpoint_every: int = Field(100, ge=1, description="steps between checkpoints")
+    eval_every: int = Field(100, ge=1, description="steps between validations")
+    eval_batches: int = Field(4, ge=1, description="eval batches per validation")
+    preview_steps: int = Field(20, ge=1, description="DDIM steps of the sample grid")
+
+
+@stage(
+    inputs={"patch_shards": "build_patches.patch_shards"},
+    outputs={"model": "model/", "report": "report/"},
+    params=TrainParams,
+    resources=Resources(cpus=2),
+    warm=False,
+)
+def train(ctx: Context[TrainParams]) -> None:
+    import time
+
+    import torch
+
+    from stages.dataset.shards import PatchShards
+    from stages.model import checkpoint as ckpt
+    from stages.model import training as tr
+    from stages.model.config import ModelConfig
+    from stages.model.ema import EMA
+    from stages.model.masks import MaskMixture
+    from stages.model.schedule import scaled_linear_schedule
+
+    p = ctx.params
+    device = torch.device("cuda" if p.device == "cuda" or (
+        p.device == "auto" and torch.cuda.is_available()) else "cpu")
+    shards = PatchShards(ctx.inputs["patch_shards"])
+    eval_split = "eval" if shards.views("eval") else "train"
+    config = ModelConfig(backbone=p.backbone, sd_path=str(p.sd_path) if p.sd_path else None,
+                         patch_size=shards.patch_size, channels=p.channels,
+                         attention_resolutions=p.attention_resolutions, attention=p.attention,
+                         attention_group=p.attention_group, geometry=p.geometry)
+    settings = tr.TrainSettings(lr=p.lr, weight_decay=p.weight_decay, ema_decay=p.ema_decay,
+                             grad_clip=p.grad_clip, image_loss_weight=p.image_loss_weight,
+                             image_loss_max_t=p.image_loss_max_t, precision=p.precision,
+                             masks=MaskMixture(full=p.mask_full, irregular=p.mask_irregular,
+                                               none=p.mask_none))
+    schedule = scaled_linear_schedule()
+    image_loss = tr.make_image_loss(p.lpips_weights, device)
+
+    # 1. Model, optimizer, EMA; initial weights from the run seed without touching global RNG.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(ctx.seed)
+        model = tr.build_model(config).to(device)
+    optimizer = tr.make_optimizer(model, settings)
+    ema = EMA(model, settings.ema_decay)
+    history: dict[str, list] = {"train": [], "val": []}
+    start = 0
+    # 2. Resume from the newest checkpoint of an interrupted run of this same key.
+    if (last := ckpt.latest_checkpoint(ctx.scratch)) is not None:
+        info = ckpt.restore_checkpoint(last, model=model, ema=ema, optimizer=optimizer)
+        start, history = info.step, info.extra["history"]
+        ctx.log.info("resumed from step %d", start)
+    eval_set = [shards.batch(eval_split, ctx.seed + 1, i, p.batch_size).to(device)
+                for i in range(p.eval_batches)]
+
+    # 3. The loop.
+    progress = ctx.progress(p.steps, "steps")
+    progress.advance(start)
+    tick = time.monotonic()
+    for step in range(start, p.steps):
+        generator = tr.step_generator(ctx.seed, step)
+        batch = shards.batch("train", ctx.seed, step, p.batch_size).to(device)
+        logs = tr.training_step(model, optimizer, ema, batch, schedule, generator, settings,
+                             image_loss)
+        history["train"].append([step + 1, logs["loss"], logs["v_loss"], logs["image_loss"]])
+        if (step + 1) % p.eval_every == 0 or step + 1 == p.steps:
+            raw = tr.validate(model, eval_set, schedule, settings, image_loss)
+            with ema.applied(model):
+                averaged = tr.validate(model, eval_set, schedule, settings, image_loss)
+            history["val"].append([step + 1, raw["loss"], averaged["loss"]])
+            ctx.log.info("step %d: val loss raw %.4f ema %.4f", step + 1, raw["loss"],
+                         averaged["loss"])
+        if (step + 1) % p.checkpoint_every == 0 and step + 1 < p.steps:
+            ckpt.save_checkpoint(ctx.scratch, model=model, ema=ema, optimizer=optimizer,
+                            config=config, step=step + 1, seed=ctx.seed,
+                            extra={"history": history})
+        now = time.monotonic()
+        progress.advance(loss=logs["loss"], steps_per_s=1.0 / max(now - tick, 1e-9))
+        tick = now
+
+    # 4. The EMA model and the report.
+    ema.copy_to(model)
+    final = history["val"][-1]
+    info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
+            "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split}
+    ckpt.save_model(ctx.outputs["model"], model=model, config=config, info=info)
+    _report(ctx.outputs["report"], model, shards, eval_split, schedule, settings, history,
+            info, ctx.seed, p, device)
+
+
+def _report(folder, model, shards, eval_split, schedule, settings, history, info, seed, p,
+            device):
+    """Loss curves, a sample grid (input, mask, prediction, truth) and metrics.json."""
+    import numpy as np
+
+    from stages.figures import contact_sheet, loss_plot, save_png
+    from stages.io.artifacts import write_json
+    from stages.model.training import preview, step_generator
+
+    train = np.array(history["train"])
+    val = np.array(history["val"])
+    loss_plot(folder / "loss_curve.png", {
+        "train loss": (train[:, 0], train[:, 1]), "val loss (raw)": (val[:, 0], val[:, 1]),
+        "val loss (EMA)": (val[:, 0], val[:, 2])}, title="training", xlabel="step",
+        ylabel="loss")
+    batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8)).to(device)
+    rows = preview(model, batch, schedule, step_generator(seed, -1), settings,
+                   steps=p.preview_steps)
+    tiles, labels = [], []
+    for name in ("given", "keep", "prediction", "truth"):
+        for image in getattr(rows, name).cpu().numpy().transpose(0, 2, 3, 1):
+            tiles.append(image)
+            labels.append(name)
+    save_png(folder / "samples.png", contact_sheet(tiles, labels=labels,
+                                                   cols=batch.batch_size, tile=96))
+    write_json(folder / "metrics.json", {**info, "final_train_loss": float(train[-10:, 1].mean())})
