@@ -52,7 +52,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     store = _store(args)
     jobs = args.jobs or os.cpu_count() or 1
     executor = make_executor(args.executor, jobs, args.ray_address)
-    display = make_display("quiet" if args.quiet else args.display, executor.slots)
+    display = make_display("quiet" if args.quiet else args.display, jobs)
     try:
         runner = Runner(dag, store, executor, targets=args.targets, meshes=args.mesh,
                         force=args.force, keep_going=args.keep_going, display=display,
@@ -307,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(exc))
     except LookupError as exc:
         return _fail(str(exc))
+    except (ConnectionError, ImportError) as exc:  # e.g. a bad --ray-address, Ray not installed
+        return _fail(f"{type(exc).__name__}: {exc}")
     except KeyboardInterrupt:
         return _fail("interrupted", 130)
 
