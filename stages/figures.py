@@ -25,20 +25,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stages.io.images import linear_to_srgb
+
 DISPLAY_KINDS = ("color", "mask", "normal", "scalar")
 _BACKGROUND = 32  # grey level around tiles and behind labels
 _LABEL_HEIGHT = 20  # px strip under each tile when labels are given
 _MARGIN = 2  # px between a tile's border and its image
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """Encode linear values with the sRGB transfer curve (IEC 61966-2-1).
-
-    x : (...) float, linear, clipped to [0, 1] -> (...) float64 in [0, 1], sRGB-encoded
-    """
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
 
 
 def infer_kind(image: np.ndarray) -> str:
@@ -234,6 +227,58 @@ def loss_plot(
     figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png")
+    return _write_atomic(Path(path), buffer.getvalue())
+
+
+def bar_chart(
+    path: str | os.PathLike,
+    table: Mapping[str, Mapping[str, float]],
+    metrics: Sequence[str],
+    *,
+    title: str = "",
+) -> Path:
+    """One panel per metric, one bar per method (NaN bars left out); saved as PNG.
+
+    table   : method -> {metric: value}
+    metrics : which metrics to plot, in order
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    methods = list(table)
+    if not methods or not metrics:
+        raise ValueError("bar_chart needs at least one method and one metric")
+    figure = Figure(figsize=(3.0 * len(metrics), 3.2), dpi=100)
+    FigureCanvasAgg(figure)
+    for k, metric in enumerate(metrics):
+        axes = figure.add_subplot(1, len(metrics), k + 1)
+        values = [float(table[m].get(metric, np.nan)) for m in methods]
+        shown = [i for i, v in enumerate(values) if np.isfinite(v)]
+        axes.bar([methods[i] for i in shown], [values[i] for i in shown], color="#4a7bb7")
+        axes.set_title(metric)
+        axes.tick_params(axis="x", labelrotation=45, labelsize=8)
+        axes.grid(True, axis="y", alpha=0.3)
+    if title:
+        figure.suptitle(title)
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png")
+    return _write_atomic(Path(path), buffer.getvalue())
+
+
+def save_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: float = 12.0) -> Path:
+    """An animated GIF (looping) of display frames, e.g. a turntable.
+
+    frames : (H, W, 3) uint8 sRGB images of one size
+    """
+    from PIL import Image
+
+    if not frames:
+        raise ValueError("save_gif needs at least one frame")
+    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
+                   duration=round(1000 / fps), loop=0, optimize=False)
     return _write_atomic(Path(path), buffer.getvalue())
 
 

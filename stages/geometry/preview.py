@@ -40,3 +40,29 @@ def mesh_preview(prepared: PreparedMesh, size: int = 256, texture: np.ndarray | 
     tiles.append(layout.astype(np.float32))
     labels.append("UV layout")
     return contact_sheet(tiles, labels=labels, cols=5, tile=size)
+
+
+def turntable(mesh, texture: np.ndarray, frames: int = 24, size: int = 256,
+              elevation_deg: float = 20.0) -> list[np.ndarray]:
+    """Lit renders of the textured mesh from `frames` azimuths around +Y, as uint8 sRGB frames:
+    albedo x (ambient + a key light above the camera), over a dark background."""
+    from stages.figures import to_display
+    from stages.geometry.cameras import Camera
+
+    caster = RayCaster(mesh)
+    distance = 0.8660254 / math.sin(math.radians(20.0))
+    e = math.radians(elevation_deg)
+    out = []
+    for k in range(frames):
+        a = 2 * math.pi * k / frames
+        direction = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+        cam = Camera(tuple(distance * direction), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                     math.radians(40.0), size, size)
+        g = render_gbuffer(mesh, cam, caster, supersample=3)
+        key = direction + np.array([0.0, 0.8, 0.0])
+        key /= np.linalg.norm(key)
+        light = 0.25 + 0.85 * np.clip(g.normal_world @ key, 0.0, 1.0)[..., None]
+        image = render_material(g, texture).albedo * light
+        cover = g.coverage[..., None]
+        out.append(to_display((image * cover + 0.03 * (1 - cover)).astype(np.float32), "color"))
+    return out

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from scipy import linalg
 
-from stages.figures import linear_to_srgb
+from stages.io.images import linear_to_srgb
 
 _INPUT_HINT = "export the network with inputs (N, 3, H, W) float32, sRGB in [0, 1]"
 

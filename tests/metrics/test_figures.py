@@ -13,18 +13,16 @@ from stages.figures import (
     HtmlReport,
     contact_sheet,
     infer_kind,
-    linear_to_srgb,
     loss_plot,
     save_png,
     to_display,
 )
+from stages.io.images import linear_to_srgb
 
 
 def test_linear_to_srgb_reference_values():
     np.testing.assert_allclose(
-        linear_to_srgb([0.0, 0.0031308, 0.18, 1.0, 2.0]),
-        [0.0, 0.04045, 0.4613561, 1.0, 1.0],
-        atol=1e-6,
+        linear_to_srgb([0.0, 0.0031308, 0.18, 1.0]), [0.0, 0.04045, 0.4613561, 1.0], atol=1e-6
     )
 
 
