@@ -9,8 +9,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.dag import available_stages, load_stage  # noqa: E402
-from pipeline.stage import Input, MeshSource  # noqa: E402
+from pipeline.dag import available_stages, load_stage
+from pipeline.stage import Input, MeshSource
 
 ORDER = ["prepare_mesh", "sample_cameras", "render_controls", "prompts", "generate_views",
          "delight", "backproject", "build_patches", "train", "make_brush", "complete", "fill",
@@ -33,7 +33,7 @@ def stage_reference(package: str = "stages") -> str:
             st = load_stage(package, name)
         except LookupError:
             continue  # a module of the package that declares no stage
-        summary = st.fn.__module__ and sys.modules[st.fn.__module__].__doc__ or ""
+        summary = sys.modules[st.fn.__module__].__doc__ or ""
         lines.append(f"#### `{name}`")
         lines.append("")
         lines.append(summary.strip().split("\n\n")[0].replace("\n", " "))
