@@ -34,10 +34,11 @@ class EvaluateParams(Params):
         "auto", description="ground truth: the test view's generated texture (views), the "
         "mesh's own texture (mesh), or auto (views, else mesh)")
     turntable_frames: int = Field(24, ge=1, le=120, description="frames of the lit turntable")
-    lpips_onnx: ExternalPath | None = None
-    fid_onnx: ExternalPath | None = None
-    cmmd_onnx: ExternalPath | None = None
-    dreamsim_onnx: ExternalPath | None = None
+    lpips_onnx: ExternalPath | None = Field(None, description="LPIPS network (ONNX, contract "
+                                            "in stages/metrics/networks.py)")
+    fid_onnx: ExternalPath | None = Field(None, description="FID feature extractor (ONNX)")
+    cmmd_onnx: ExternalPath | None = Field(None, description="CMMD image embedder (ONNX)")
+    dreamsim_onnx: ExternalPath | None = Field(None, description="DreamSim network (ONNX)")
 
 
 @stage(

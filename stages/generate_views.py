@@ -23,7 +23,8 @@ from pipeline import Context, ExternalPath, Params, stage
 
 
 class GenerateViewsParams(Params):
-    backend: Literal["procedural", "folder", "diffusers"] = "procedural"
+    backend: Literal["procedural", "folder", "diffusers"] = Field(
+        "procedural", description="view generator (see the module docstring)")
     min_quality: float = Field(0.2, ge=0.0, le=1.0, description="drop views scoring below")
     # procedural
     specular_probability: float = Field(0.0, ge=0.0, le=1.0, description="procedural: share "
@@ -34,13 +35,17 @@ class GenerateViewsParams(Params):
     folder: ExternalPath | None = Field(None, description="folder: the views, <view id>.png")
     # diffusers
     base_model: ExternalPath | None = Field(None, description="diffusers: SD 1.5 folder")
-    normal_controlnet: ExternalPath | None = None
-    depth_controlnet: ExternalPath | None = None
-    canny_controlnet: ExternalPath | None = None
+    normal_controlnet: ExternalPath | None = Field(None, description="diffusers: normal "
+                                                   "ControlNet folder")
+    depth_controlnet: ExternalPath | None = Field(None, description="diffusers: depth "
+                                                  "ControlNet folder")
+    canny_controlnet: ExternalPath | None = Field(None, description="diffusers: canny "
+                                                  "ControlNet folder")
     steps: int = Field(30, ge=1, description="diffusers: sampler steps")
     guidance_scale: float = Field(7.5, ge=0.0, description="diffusers: classifier-free guidance")
     device: str = Field("cpu", description="diffusers: torch device")
-    dtype: Literal["float32", "float16", "bfloat16"] = "float32"
+    dtype: Literal["float32", "float16", "bfloat16"] = Field(
+        "float32", description="diffusers: weights precision (half needs a GPU)")
 
 
 @stage(

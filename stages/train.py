@@ -33,16 +33,20 @@ class TrainParams(Params):
     mask_irregular: float = Field(0.6, ge=0, description="share of irregular stroke/box masks")
     mask_none: float = Field(0.15, ge=0, description="share of patches with nothing hidden")
     # model (ablations: attention per_patch, geometry false)
-    backbone: Literal["unet", "sd"] = "unet"
+    backbone: Literal["unet", "sd"] = Field("unet", description="small pixel UNet, or SD 2.1 "
+                                            "unCLIP (extra sd, local weights)")
     sd_path: ExternalPath | None = Field(None, description="sd: local SD 2.1 unCLIP folder")
     channels: tuple[int, ...] = Field((32, 64, 96, 128), description="unet: width per level")
     attention_resolutions: tuple[int, ...] = Field((16, 8), description="levels with attention")
-    attention: Literal["batch", "per_patch"] = "batch"
+    attention: Literal["batch", "per_patch"] = Field("batch", description="batch "
+                                                     "multi-attention, or per patch (ablation)")
     attention_group: int = Field(0, ge=0, description="patches per attention group; 0: all")
     geometry: bool = Field(True, description="condition on normals and positions")
     # run
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    precision: Literal["fp32", "bf16"] = "fp32"
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
+                                                   "available")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="autocast of the forward "
+                                               "pass")
     checkpoint_every: int = Field(100, ge=1, description="steps between checkpoints")
     eval_every: int = Field(100, ge=1, description="steps between validations")
     eval_batches: int = Field(4, ge=1, description="eval batches per validation")
