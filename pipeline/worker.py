@@ -17,6 +17,7 @@ import shutil
 import sys
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -148,7 +149,9 @@ def _versions() -> dict[str, str]:
     if _versions_cache[0] != len(sys.modules):
         out = {"python": platform.python_version()}
         for name in sorted({m.split(".")[0] for m in list(sys.modules)}):
-            version = getattr(sys.modules.get(name), "__version__", None)
+            with warnings.catch_warnings():  # some packages deprecate __version__
+                warnings.simplefilter("ignore")
+                version = getattr(sys.modules.get(name), "__version__", None)
             if isinstance(version, str) and not name.startswith("_"):
                 out[name] = version
         _versions_cache = (len(sys.modules), out)

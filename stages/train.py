@@ -70,6 +70,7 @@ def train(ctx: Context[TrainParams]) -> None:
     from stages.model import training as tr
     from stages.model.config import ModelConfig
     from stages.model.ema import EMA
+    from stages.model.folder import save_denoiser
     from stages.model.masks import MaskMixture
     from stages.model.schedule import scaled_linear_schedule
 
@@ -136,7 +137,7 @@ def train(ctx: Context[TrainParams]) -> None:
     final = history["val"][-1]
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
             "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split}
-    ckpt.save_model(ctx.outputs["model"], model=model, config=config, info=info)
+    save_denoiser(ctx.outputs["model"], model, training=info)
     _report(ctx.outputs["report"], model, shards, eval_split, schedule, settings, history,
             info, ctx.seed, p, device)
 

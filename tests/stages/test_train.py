@@ -100,5 +100,5 @@ def test_killed_training_resumes_and_equals_uninterrupted(tmp_path):
     assert metrics["steps"] == 400 and metrics["val_loss_ema"] > 0
     config = json.loads((Store(store).output_path(resumed["outputs"]["model"]) /
                          "config.json").read_text())
-    assert config["config"]["channels"] == [8, 16] and config["config"]["patch_size"] == 16
+    assert config["model"]["channels"] == [8, 16] and config["model"]["patch_size"] == 16
     assert torch.isfinite(next(iter(a.values()))).all()

@@ -1,0 +1,177 @@
+"""One batch of the applications: target patches and brush references through the model, and
+the predictions back into texels.
+
+Per batch (paper 4.1-4.2): render the targets from the texture as completed so far (its known
+texels are the targets' given pixels), choose references from the brush for these targets, run
+targets and references through the model in one batch with synchronised diffusion, keep the
+targets' predictions and fuse them into texels by back-projection weight. What to do with the
+fused texels (write into empty ones, blend) is the caller's.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from stages.apps.brush import Brush
+from stages.apps.coverage import TexelProjection
+from stages.apps.references import (
+    Descriptor,
+    Features,
+    mean_known_colours,
+    normal_statistics,
+    select_references,
+)
+from stages.apps.sync import (
+    DiffusionSettings,
+    TexelValues,
+    UVFusion,
+    fuse_patches,
+    synchronised_sample,
+)
+from stages.geometry.cameras import Camera
+from stages.geometry.mesh import Mesh
+from stages.geometry.patches import Patches, render_patches, to_patch_batch
+from stages.geometry.raycast import RayCaster
+
+if TYPE_CHECKING:
+    import torch
+
+    from stages.model.denoiser import Denoiser
+    from stages.model.schedule import NoiseSchedule
+
+CHANNELS = ("albedo", "material")
+
+
+class ReferencePool(NamedTuple):
+    """A brush ready for reference selection (descriptors and colours computed once).
+
+    brush    : the brush
+    channel  : "albedo" or "material", the brush channel the references show
+    features : descriptors of all brush patches
+    colours  : (N, 3) float64 mean known colour of each patch in that channel
+    describe : the descriptor used (targets are described the same way)
+    """
+
+    brush: Brush
+    channel: str
+    features: Features
+    colours: np.ndarray
+    describe: Descriptor
+
+
+class BatchOutput(NamedTuple):
+    """Result of `inpaint_batch`.
+
+    targets    : the rendered target patches (with their gbuffers)
+    albedo     : (n, H, W, 3) float32 predictions in [0, 1] (albedo or material)
+    values     : the predictions fused into texels
+    references : (k,) int64 brush patches used as references
+    seconds    : wall time of "render" (targets, references, batch), "diffusion" (model calls
+                 and sampler), "sync" (UV fusion of the synchronised steps) and
+                 "backprojection" (predictions into texels)
+    """
+
+    targets: Patches
+    albedo: np.ndarray
+    values: TexelValues
+    references: np.ndarray
+    seconds: dict[str, float]
+
+
+def reference_pool(
+    brush: Brush, channel: str = "albedo", describe: Descriptor = normal_statistics
+) -> ReferencePool:
+    """Describe a brush's patches once for all batches of a fill or completion."""
+    if channel not in CHANNELS:
+        raise ValueError(f"channel must be one of {CHANNELS}, got {channel!r}")
+    if channel == "material" and brush.material is None:
+        raise ValueError(
+            f"the brush (from a {brush.source}) has no material channel: make a material brush "
+            "from a folder with roughness and/or metallic maps, or fill albedo"
+        )
+    colour = brush.albedo if channel == "albedo" else brush.material
+    return ReferencePool(
+        brush,
+        channel,
+        describe(brush.normals, brush.coverage),
+        mean_known_colours(colour, brush.known),
+        describe,
+    )
+
+
+def inpaint_batch(
+    model: Denoiser,
+    schedule: NoiseSchedule,
+    mesh: Mesh,
+    caster: RayCaster,
+    cameras: Sequence[Camera],
+    projections: Sequence[TexelProjection],
+    texture: np.ndarray,
+    known: np.ndarray,
+    pool: ReferencePool,
+    references: int,
+    settings: DiffusionSettings,
+    generator: torch.Generator,
+    device: str = "cpu",
+) -> BatchOutput:
+    """Inpaint the patches of `cameras` and fuse the predictions into texels.
+
+    cameras, projections : the n targets' cameras and their texel projections
+    texture              : (T, T, 3) float texture being completed (albedo or packed material)
+    known                : (T, T) float {0, 1}, its texels the targets are given
+    pool                 : the brush's references (`reference_pool`)
+    references           : references per batch (at most the brush's size)
+    device               : torch device of `model`
+    """
+    import torch
+
+    from stages.model.batch import PatchBatch, make_conditions
+
+    if pool.brush.resolution != cameras[0].height:
+        raise ValueError(
+            f"brush patches are {pool.brush.resolution} px but the target cameras render "
+            f"{cameras[0].height} px: make the brush with resolution={cameras[0].height}"
+        )
+    start = time.perf_counter()
+    # 1. Targets from the texture as far as it is known.
+    targets = render_patches(mesh, caster, cameras, texture, known)
+    # 2. References for these targets: geometry by NNFM, colour by the targets' known albedo.
+    chosen = select_references(
+        pool.describe(targets.normals, targets.coverage),
+        pool.features,
+        references,
+        mean_known_colours(targets.albedo, targets.known),
+        pool.colours,
+    )
+    # 3. Targets and references in one batch; only targets are denoised.
+    reference_image = pool.brush.reference
+    parts = [
+        to_patch_batch(targets, reference_image),
+        to_patch_batch(pool.brush.patches(chosen), reference_image, pool.channel),
+    ]
+    fields = ("albedo", "known", "coverage", "normals", "positions")
+    batch = PatchBatch(
+        **{name: torch.cat([getattr(p, name) for p in parts]) for name in fields},
+        reference=parts[0].reference,
+    ).to(device)
+    is_target = torch.zeros(batch.batch_size, dtype=torch.bool)
+    is_target[: len(cameras)] = True
+    fusion = UVFusion(projections, targets.gbuffers, texture, known)
+    conditions = make_conditions(batch, batch.known)
+    seconds = {"render": time.perf_counter() - start}
+    start = time.perf_counter()
+    albedo = synchronised_sample(
+        model, conditions, schedule, generator, is_target, settings, fusion
+    )
+    images = albedo.permute(0, 2, 3, 1).cpu().numpy().astype(np.float32)
+    seconds["diffusion"] = time.perf_counter() - start - fusion.seconds
+    seconds["sync"] = fusion.seconds
+    # 4. Predictions back into texels.
+    start = time.perf_counter()
+    values = fuse_patches(images, projections)
+    seconds["backprojection"] = time.perf_counter() - start
+    return BatchOutput(targets, images, values, chosen, seconds)

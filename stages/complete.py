@@ -1,0 +1,168 @@
+"""complete: the full texture of a mesh from one test view (paper 4.4, automatic completion).
+
+From the view's back-projected partial texture: a reference brush over its known region, local
+cameras over the whole surface chosen greedily (each overlapping completed texture by at least
+`min_overlap`, adding the most new texture, no two targets of a batch overlapping), batches of
+targets and references through the trained model with synchronised diffusion, predictions
+back-projected into still-empty texels, seams dilated and holes filled. The model may come from
+another mesh (transfer: wire `model` to `{from: train.model, mesh: other}`).
+
+Outputs: `texture` (albedo.png, alpha.png, coverage.json: texel fractions by known / model /
+dilation / hole fill / empty) and `preview` (partial vs completed texture, texel sources, and
+renders before and after).
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from pipeline import Context, ExternalPath, Params, Resources, stage
+
+
+class CompleteParams(Params):
+    view: int = Field(0, ge=0, description="index of the view in the split's test list")
+    texture_size: int | None = Field(
+        None, ge=16, description="output texture side in texels (default: the partial's)"
+    )
+    patch_size: int | None = Field(
+        None, ge=8, description="target and reference patch side in px (default: the model's)"
+    )
+    brush_patches: int = Field(64, ge=1, description="reference patches sampled from the view")
+    batch_targets: int = Field(8, ge=1, description="target patches per batch (paper: 8)")
+    batch_references: int = Field(8, ge=1, description="reference patches per batch (paper: 8)")
+    steps: int = Field(20, ge=1, description="DDIM steps (paper: 20)")
+    sync_steps: int = Field(8, ge=0, description="first steps fused in UV space (paper: 8)")
+    renoise_steps: int = Field(18, ge=1, description="steps after re-noising (paper: 18)")
+    min_overlap: float = Field(
+        0.2, ge=0.0, le=1.0, description="least overlap of a camera with completed texture"
+    )
+    camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
+    camera_distance: float = Field(0.25, gt=0.0, description="local camera distance (paper)")
+    dilation: int = Field(2, ge=0, description="texel rings of final seam dilation")
+    vgg_weights: ExternalPath | None = Field(
+        None, description="VGG16 safetensors for NNFM on VGG features (default: normal stats)"
+    )
+    device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
+
+
+@stage(
+    inputs={
+        "mesh": "prepare_mesh.mesh",
+        "model": "train.model",
+        "partial_textures": "backproject.partial_textures",
+        "split": "sample_cameras.split",
+        "cameras": "sample_cameras.cameras",
+    },
+    outputs={"texture": "texture/", "preview": "preview.png"},
+    params=CompleteParams,
+    resources=Resources(cpus=2),
+    warm=True,
+)
+def complete(ctx: Context[CompleteParams]) -> None:
+    """Complete the mesh's texture from one test view's partial texture."""
+    import numpy as np
+    import torch
+
+    from stages.apps.artifacts import (
+        TextureArtifact,
+        read_camera,
+        read_partial_view,
+        split_test_view,
+        write_texture_folder,
+    )
+    from stages.apps.brush import PatchSampling, brush_from_view, view_reference
+    from stages.apps.complete import (
+        CompletionSettings,
+        batch_progress,
+        complete_texture,
+        plan_completion,
+        resample_partial,
+    )
+    from stages.apps.coverage import CameraSettings, texel_map
+    from stages.apps.inpaint import reference_pool
+    from stages.apps.previews import completion_preview
+    from stages.apps.references import make_descriptor
+    from stages.apps.sync import DiffusionSettings
+    from stages.figures import save_png
+    from stages.geometry.raycast import RayCaster
+    from stages.io.mesh_artifact import load_prepared
+    from stages.model.folder import load_denoiser, load_schedule
+
+    p = ctx.params
+    # 1. The mesh, the test view and its partial texture at the output resolution.
+    mesh = load_prepared(ctx.inputs["mesh"]).mesh
+    caster = RayCaster(mesh)
+    view_id = split_test_view(ctx.inputs["split"], p.view)
+    partial = read_partial_view(ctx.inputs["partial_textures"], view_id)
+    size = p.texture_size or partial.texture.shape[0]
+    texture, alpha = resample_partial(partial.texture, partial.alpha, size)
+    ctx.log.info("view %s: %.1f%% of %d^2 texels known", view_id, 100 * alpha.mean(), size)
+
+    # 2. The model (kept loaded across meshes) and the settings.
+    folder = ctx.inputs["model"]
+    model = ctx.warm(f"denoiser:{folder}:{p.device}", lambda: load_denoiser(folder, p.device))
+    schedule = load_schedule(folder)
+    patch = p.patch_size or model.config.patch_size
+    settings = CompletionSettings(
+        cameras=CameraSettings(
+            resolution=patch, distance=p.camera_distance, density=p.camera_density
+        ),
+        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps),
+        batch_targets=p.batch_targets,
+        batch_references=p.batch_references,
+        min_overlap=p.min_overlap,
+        dilation=p.dilation,
+    )
+
+    # 3. The brush: patches over the view's known region, the view itself as global reference.
+    camera = read_camera(ctx.inputs["cameras"], view_id)
+    brush = brush_from_view(
+        mesh,
+        caster,
+        texture,
+        alpha,
+        partial.face_weights,
+        view_reference(mesh, caster, camera, texture, alpha),
+        ctx.rng,
+        PatchSampling(count=p.brush_patches, resolution=patch, distance=p.camera_distance),
+    )
+    pool = reference_pool(brush, "albedo", make_descriptor(p.vgg_weights, p.device))
+
+    # 4. Plan the cameras, then run the batches.
+    plan = plan_completion(mesh, caster, texel_map(mesh, size), alpha, ctx.rng, settings)
+    ctx.log.info(
+        "%d cameras, %d batches (%d targets), %d chosen below the overlap",
+        len(plan.cameras.cameras),
+        len(plan.batches),
+        sum(len(b) for b in plan.batches),
+        plan.relaxed,
+    )
+    result = complete_texture(
+        plan,
+        mesh,
+        caster,
+        texture,
+        pool,
+        model,
+        schedule,
+        torch.Generator().manual_seed(ctx.seed),
+        settings,
+        p.device,
+        batch_progress(lambda n: ctx.progress(n, "completion batches")),
+    )
+    ctx.log.info("coverage %s; seconds %s", result.coverage, result.seconds)
+
+    # 5. Outputs.
+    coverage = {
+        **result.coverage,
+        "view": view_id,
+        "batches": len(plan.batches),
+        "relaxed": plan.relaxed,
+    }
+    write_texture_folder(
+        ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
+    )
+    preview = completion_preview(
+        mesh, caster, texture, result.texture, result.source, np.random.default_rng(ctx.seed)
+    )
+    save_png(ctx.outputs["preview"], preview)

@@ -1,0 +1,110 @@
+"""The `train.model` artifact: a trained denoiser and its noise schedule (this module's file I/O).
+
+A folder with two files:
+    model.safetensors  the weights to sample with (the EMA weights), under the backbone's own
+                       state-dict names; frozen parameters (SD's VAE and image encoder) are left
+                       out and come from the backbone's local source
+    config.json        {"format": "gloss.model", "version": 1,
+                        "model": ModelConfig.to_dict(),
+                        "schedule": {"num_timesteps", "beta_min", "beta_max"} (scaled linear),
+                        "training": {...} free-form training info (steps, seed, losses)}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from stages.model.denoiser import Denoiser
+    from stages.model.schedule import NoiseSchedule
+
+FORMAT = "gloss.model"
+VERSION = 1
+
+
+def save_denoiser(
+    folder: str | os.PathLike,
+    model: nn.Module,
+    *,
+    num_timesteps: int = 1000,
+    beta_min: float = 8.5e-4,
+    beta_max: float = 1.2e-2,
+    training: dict[str, Any] | None = None,
+) -> None:
+    """Write `model` (a backbone from `stages.model.training.build_model`, with the weights to
+    sample with already in place, e.g. inside `ema.applied(model)`) and its schedule."""
+    from safetensors.torch import save_file
+
+    from stages.io.atomic import atomic_path
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    frozen = {name for name, p in model.named_parameters() if not p.requires_grad}
+    tensors = {
+        k: v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k not in frozen
+    }
+    with atomic_path(folder / "model.safetensors") as tmp:
+        save_file(tensors, str(tmp))
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model": model.config.to_dict(),
+        "schedule": {"num_timesteps": num_timesteps, "beta_min": beta_min, "beta_max": beta_max},
+        "training": training or {},
+    }
+    with atomic_path(folder / "config.json") as tmp:
+        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+
+
+def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
+    """The denoiser of a model folder, in eval mode on `device`."""
+    from safetensors.torch import load_file
+
+    from stages.model.config import ModelConfig
+    from stages.model.training import build_model
+
+    folder = Path(folder)
+    meta = _read_config(folder)
+    weights_path = folder / "model.safetensors"
+    if not weights_path.is_file():
+        raise FileNotFoundError(f"{folder} has no model.safetensors: re-run the train stage")
+    model = build_model(ModelConfig.from_dict(meta["model"]))
+    weights = load_file(str(weights_path))
+    frozen = {name for name, p in model.named_parameters() if not p.requires_grad}
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items() if k not in frozen}
+    stored = {k: tuple(v.shape) for k, v in weights.items()}
+    stray = sorted(k for k in expected.keys() | stored.keys() if expected.get(k) != stored.get(k))
+    if stray:
+        raise ValueError(
+            f"{weights_path} does not fit its config.json ({len(stray)} names or shapes differ, "
+            f"e.g. {stray[0]!r}): the folder mixes two models; re-run the train stage"
+        )
+    model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
+    return model.to(device).eval()
+
+
+def load_schedule(folder: str | os.PathLike) -> NoiseSchedule:
+    """The noise schedule a model folder was trained with."""
+    from stages.model.schedule import scaled_linear_schedule
+
+    return scaled_linear_schedule(**_read_config(Path(folder))["schedule"])
+
+
+def _read_config(folder: Path) -> dict[str, Any]:
+    path = folder / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{folder} holds no model (config.json missing): pass the train stage's model folder"
+        )
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise ValueError(
+            f"{path} is {meta.get('format')} version {meta.get('version')}, expected {FORMAT} "
+            f"version {VERSION}: re-run the train stage with this version of the pipeline"
+        )
+    return meta

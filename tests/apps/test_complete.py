@@ -1,0 +1,156 @@
+"""Automatic completion with an oracle model: cameras, batching and back-projection reproduce
+the true texture on the texels the view did not see."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stages.apps.brush import PatchSampling, brush_from_view
+from stages.apps.complete import (
+    DILATION,
+    EMPTY,
+    HOLE_FILL,
+    KNOWN,
+    MODEL,
+    CompletionSettings,
+    batch_progress,
+    complete_texture,
+    coverage_report,
+    plan_completion,
+    resample_partial,
+    seal_texture,
+)
+from stages.apps.coverage import CameraSettings
+from stages.apps.inpaint import reference_pool
+from stages.metrics.image import psnr
+from stages.model.schedule import scaled_linear_schedule
+from tests.apps.conftest import PATCH
+from tests.apps.oracle import OracleDenoiser
+
+SCHEDULE = scaled_linear_schedule()
+SETTINGS = CompletionSettings(cameras=CameraSettings(resolution=PATCH))
+
+
+def _complete(scene, truth, partial, alpha, settings=SETTINGS):
+    plan = plan_completion(
+        scene.mesh, scene.caster, scene.texels, alpha, np.random.default_rng(0), settings
+    )
+    oracle = OracleDenoiser(SCHEDULE)
+    oracle.register(
+        scene.mesh, scene.caster, [plan.cameras.cameras[c] for b in plan.batches for c in b], truth
+    )
+    brush = brush_from_view(
+        scene.mesh,
+        scene.caster,
+        partial,
+        alpha,
+        scene.view.face_weights,
+        scene.view.image,
+        np.random.default_rng(1),
+        PatchSampling(count=16, resolution=PATCH),
+    )
+    seen = []
+    result = complete_texture(
+        plan,
+        scene.mesh,
+        scene.caster,
+        partial,
+        reference_pool(brush),
+        oracle,
+        SCHEDULE,
+        torch.Generator().manual_seed(0),
+        settings,
+        progress=lambda done, total: seen.append((done, total)),
+    )
+    assert seen == [(i + 1, len(plan.batches)) for i in range(len(plan.batches))]
+    return plan, result
+
+
+@pytest.mark.parametrize("scene", ["ball", "spot"])
+def test_oracle_completion_reproduces_the_texture(scene, request):
+    s = request.getfixturevalue(scene)
+    _, result = _complete(s, s.texture, s.view.texture, s.view.alpha)
+    mapped = s.texels.mapped
+    cov = result.coverage
+    assert cov["texels"] == mapped.sum()
+    assert cov["empty"] == 0.0 and cov["known"] + cov["model"] + cov["dilation"] + cov[
+        "hole_fill"
+    ] == pytest.approx(1.0)
+    assert 1.0 - cov["empty"] >= 0.99  # covers the UV-mapped texels
+    assert cov["known"] + cov["model"] >= 0.90  # written by the model, not dilation or hole fill
+    assert cov["model"] / (1.0 - cov["known"]) >= 0.90
+    unseen = mapped & (s.view.alpha == 0)
+    assert psnr(result.texture[unseen], s.texture[unseen]) > 35.0
+    known = s.view.alpha > 0
+    assert np.array_equal(result.texture[known], s.view.texture[known])  # known texels kept
+    assert np.all(result.source[known] == KNOWN) and result.alpha[mapped].min() == 1.0
+
+
+def test_completion_of_packed_material_channels(ball):
+    """PBR: (metallic, roughness, 0) completed by the same machinery (the oracle knows them)."""
+    material = np.zeros_like(ball.texture)
+    material[..., 0] = ball.texture[..., 2]  # metallic
+    material[..., 1] = 1.0 - ball.texture[..., 1]  # roughness
+    alpha = ball.view.alpha
+    _, result = _complete(ball, material, material * alpha[..., None], alpha)
+    unseen = ball.texels.mapped & (alpha == 0)
+    assert psnr(result.texture[unseen], material[unseen]) > 35.0
+    assert np.abs(result.texture[..., 2]).max() < 1e-3
+
+
+def test_completion_at_another_resolution(ball):
+    texture, alpha = resample_partial(ball.view.texture, ball.view.alpha, 64)
+    assert texture.shape == (64, 64, 3) and set(np.unique(alpha)) <= {0.0, 1.0}
+    # a texel is known only when every input texel it reads is known
+    assert 0.5 * ball.view.alpha.mean() < alpha.mean() <= ball.view.alpha.mean() + 0.01
+    same = resample_partial(ball.view.texture, ball.view.alpha, 128)
+    assert np.array_equal(same[0], ball.view.texture) and np.array_equal(same[1], ball.view.alpha)
+
+
+def test_seal_dilates_seams_then_fills_holes_from_the_nearest_texel():
+    t = 16
+    texture = np.zeros((t, t, 3), np.float32)
+    filled = np.zeros((t, t), bool)
+    texture[:, :8], filled[:, :8] = 0.5, True
+    mapped = np.zeros((t, t), bool)
+    mapped[:, :14] = True
+    source = np.where(filled, MODEL, EMPTY).astype(np.uint8)
+    sealed = seal_texture(texture, filled, source, mapped, mapped, dilation=2)
+    assert np.all(sealed.source[:, 8:10] == DILATION)
+    assert np.all(sealed.source[:, 10:14] == HOLE_FILL)
+    # unmapped texels next to the region are padded (dilation wraps around the texture edge)
+    assert np.all(sealed.source[:, 14:] == EMPTY) and sealed.filled[:, 14:].all()
+    np.testing.assert_allclose(sealed.texture[mapped], 0.5)
+    report = coverage_report(sealed.source, mapped)
+    assert report == {
+        "known": 0.0,
+        "model": 8 / 14,
+        "dilation": 2 / 14,
+        "hole_fill": 4 / 14,
+        "empty": 0.0,
+        "texels": 16.0 * 14,
+    }
+
+
+def test_batch_progress_opens_one_bar_and_advances_it():
+    class Bar:
+        def __init__(self, total: int) -> None:
+            self.total, self.done, self.opened = total, 0, 1
+
+        def advance(self, n: int) -> None:
+            self.done += n
+
+    bars = []
+    report = batch_progress(lambda n: bars.append(Bar(n)) or bars[-1])
+    for done in (1, 2, 5):
+        report(done, 5)
+    assert len(bars) == 1 and bars[0].total == 5 and bars[0].done == 5
+
+
+def test_completion_settings_are_checked():
+    with pytest.raises(ValueError, match="batch_targets and batch_references must be >= 1"):
+        CompletionSettings(batch_targets=0)
+    with pytest.raises(ValueError, match="min_overlap and min_new_fraction are fractions"):
+        CompletionSettings(min_overlap=1.5)

@@ -1,0 +1,264 @@
+"""The complete, make_brush and fill stages end to end, with a tiny model trained for a few
+steps, on artifacts in the upstream formats."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import Context, MeshEntry
+from stages.apps.artifacts import read_texture_folder
+from stages.apps.brush import load_brush
+from stages.complete import CompleteParams, complete
+from stages.fill import FillParams, fill
+from stages.io.images import read_image, write_png
+from stages.io.mesh_files import load_mesh_file
+from stages.make_brush import MakeBrushParams, make_brush
+from tests.apps.scenes import bumpy_ball, true_texture
+from tests.apps.upstream import write_prepared, write_view_artifacts
+
+SIZE = 64  # texture side
+FAST = {"steps": 4, "sync_steps": 2, "renoise_steps": 3}
+
+
+def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> dict[str, Path]:
+    outputs = {}
+    for out, filename in stage.outputs.items():
+        outputs[out] = tmp / name / filename.rstrip("/")
+        if filename.endswith("/"):
+            outputs[out].mkdir(parents=True)
+        else:
+            outputs[out].parent.mkdir(parents=True, exist_ok=True)
+    ctx = Context(
+        params=params,
+        inputs=inputs,
+        outputs=outputs,
+        mesh=MeshEntry("m"),
+        meshes=[],
+        seed=seed,
+        scratch_dir=tmp / name / "scratch",
+        log=logging.getLogger(name),
+    )
+    stage.fn(ctx)
+    return outputs
+
+
+@pytest.fixture(scope="module")
+def upstream(tmp_path_factory):
+    root = tmp_path_factory.mktemp("upstream")
+    ball = bumpy_ball()
+    mesh = write_prepared(root / "mesh", ball, true_texture(SIZE), SIZE)
+    return {"mesh": root / "mesh", **write_view_artifacts(root, mesh, SIZE)}, mesh
+
+
+@pytest.fixture(scope="module")
+def completed(upstream, tiny_model_folder, tmp_path_factory):
+    inputs, _ = upstream
+    tmp = tmp_path_factory.mktemp("complete")
+    params = CompleteParams(brush_patches=16, **FAST)
+    return _run(complete, params, {**inputs, "model": tiny_model_folder}, tmp, "complete")
+
+
+def test_complete_writes_a_full_texture_and_a_preview(completed, upstream):
+    _, mesh = upstream
+    texture = read_texture_folder(completed["texture"])
+    assert texture.albedo.shape == (SIZE, SIZE, 3) and texture.material is None
+    cov = texture.coverage
+    fractions = cov["known"] + cov["model"] + cov["dilation"] + cov["hole_fill"] + cov["empty"]
+    assert fractions == pytest.approx(1.0) and cov["empty"] == 0.0
+    assert cov["model"] > 0.5 and cov["view"] == "view-0002" and cov["relaxed"] == 0
+    from stages.apps.coverage import texel_map
+
+    mapped = texel_map(mesh, SIZE).mapped
+    assert texture.alpha[mapped].min() == 1.0
+    preview = read_image(completed["preview"])
+    assert preview.shape[0] > 256 and preview.shape[1] >= 3 * 256
+
+
+def test_complete_at_another_texture_size(upstream, tiny_model_folder, tmp_path):
+    inputs, _ = upstream
+    params = CompleteParams(
+        brush_patches=8, texture_size=48, steps=2, sync_steps=0, renoise_steps=2
+    )
+    out = _run(complete, params, {**inputs, "model": tiny_model_folder}, tmp_path, "c48")
+    assert read_texture_folder(out["texture"]).albedo.shape == (48, 48, 3)
+
+
+def test_make_brush_from_each_source(upstream, tmp_path):
+    inputs, _ = upstream
+    view = _run(make_brush, MakeBrushParams(patches=6, resolution=16), inputs, tmp_path, "v")
+    assert load_brush(view["brush"]).source == "view"
+    faces = tmp_path / "faces.txt"
+    weights = np.load(inputs["partial_textures"] / "view-0002" / "face_weights.npy")
+    faces.write_text(" ".join(str(f) for f in np.flatnonzero(weights > 0)[:40]))
+    guided = _run(
+        make_brush,
+        MakeBrushParams(patches=6, resolution=16, faces=faces, min_known=0.5),
+        inputs,
+        tmp_path,
+        "g",
+    )
+    assert load_brush(guided["brush"]).info["faces"] == 40
+    material = tmp_path / "bricks"
+    material.mkdir()
+    write_png(material / "bricks_albedo.png", np.full((8, 8, 3), 0.4))
+    write_png(material / "bricks_roughness.png", np.full((8, 8), 0.6), srgb=False)
+    mat = _run(
+        make_brush,
+        MakeBrushParams(source="material", material=material, patches=4, resolution=16),
+        inputs,
+        tmp_path,
+        "m",
+    )
+    brush = load_brush(mat["brush"])
+    assert brush.source == "material" and brush.material is not None
+    mesh = _run(
+        make_brush, MakeBrushParams(source="mesh", patches=4, resolution=16), inputs, tmp_path, "t"
+    )
+    assert load_brush(mesh["brush"]).source == "mesh"
+
+
+def test_make_brush_errors_name_the_fix(upstream, tmp_path):
+    inputs, _ = upstream
+    with pytest.raises(ValueError, match="source 'material' needs material"):
+        MakeBrushParams(source="material")
+    with pytest.raises(ValueError, match="only read by source 'view'"):
+        MakeBrushParams(source="mesh", view="view-0001")
+    untextured = tmp_path / "untextured"
+    write_prepared(untextured, bumpy_ball(), None, SIZE)
+    with pytest.raises(ValueError, match="the mesh has no texture to make a brush from"):
+        _run(
+            make_brush,
+            MakeBrushParams(source="mesh", patches=4, resolution=16),
+            {**inputs, "mesh": untextured},
+            tmp_path,
+            "u",
+        )
+    with pytest.raises(ValueError, match="source 'view' needs the partial_textures and cameras"):
+        _run(
+            make_brush,
+            MakeBrushParams(patches=4, resolution=16),
+            {**inputs, "partial_textures": None},
+            tmp_path,
+            "n",
+        )
+
+
+@pytest.fixture(scope="module")
+def brush_folder(upstream, tmp_path_factory):
+    inputs, _ = upstream
+    tmp = tmp_path_factory.mktemp("brush")
+    return _run(
+        make_brush, MakeBrushParams(source="mesh", patches=8, resolution=16), inputs, tmp, "b"
+    )["brush"]
+
+
+def test_fill_on_a_completed_texture_changes_only_the_selection(
+    upstream, completed, tiny_model_folder, brush_folder, tmp_path
+):
+    inputs, mesh = upstream
+    centres = mesh.triangles.mean(axis=1)
+    faces = np.flatnonzero(np.linalg.norm(centres - centres[10], axis=1) < 0.2)
+    faces_file = tmp_path / "faces.txt"
+    faces_file.write_text("\n".join(map(str, faces)))
+    params = FillParams(faces=faces_file, blend_margin=2, **FAST)
+    out = _run(
+        fill,
+        params,
+        {
+            "mesh": inputs["mesh"],
+            "model": tiny_model_folder,
+            "brush": brush_folder,
+            "texture": completed["texture"],
+        },
+        tmp_path,
+        "fill",
+    )
+    before = read_image(completed["texture"] / "albedo.png", srgb=False)
+    after = read_image(out["texture"] / "albedo.png", srgb=False)
+    from stages.apps.coverage import texel_map
+    from stages.apps.fill import blend_weights, selection_from_faces
+
+    selection = selection_from_faces(texel_map(mesh, SIZE), faces)
+    untouched = blend_weights(selection, 2) == 0
+    assert np.array_equal(before[untouched], after[untouched])  # the PNG codes themselves
+    assert not np.array_equal(before[selection], after[selection])
+    cov = json.loads((out["texture"] / "coverage.json").read_text())
+    assert cov["empty"] == 0.0 and cov["texels"] == selection.sum()
+    assert (out["texture"] / "alpha.png").read_bytes() == (
+        completed["texture"] / "alpha.png"
+    ).read_bytes()
+    assert read_image(out["preview"]).shape[1] == 3 * 256
+
+
+def test_fill_from_a_uv_mask_and_of_the_material_channel(upstream, tiny_model_folder, tmp_path):
+    inputs, _ = upstream
+    material = tmp_path / "metal"
+    material.mkdir()
+    write_png(material / "metal_basecolor.png", np.full((8, 8, 3), 0.7))
+    write_png(material / "metal_metallic.png", np.full((8, 8), 1.0), srgb=False)
+    brush = _run(
+        make_brush,
+        MakeBrushParams(source="material", material=material, patches=4, resolution=16),
+        inputs,
+        tmp_path,
+        "mb",
+    )["brush"]
+    mask = np.zeros((32, 32))
+    mask[20:, :12] = 1.0
+    write_png(tmp_path / "mask.png", mask, srgb=False)
+    params = FillParams(uv_mask=tmp_path / "mask.png", channel="material", **FAST)
+    out = _run(
+        fill,
+        params,
+        {"mesh": inputs["mesh"], "model": tiny_model_folder, "brush": brush, "texture": None},
+        tmp_path,
+        "fm",
+    )
+    texture = read_texture_folder(out["texture"])
+    assert texture.material.shape == (SIZE, SIZE, 3) and texture.albedo.max() == 0.0
+    assert texture.material[SIZE // 2 + 8 :, : SIZE // 4].max() > 0.0
+    assert texture.material[: SIZE // 2 - 4].max() == 0.0  # nothing outside the mask's margin
+    assert texture.coverage["channel"] == "material"
+
+
+def test_fill_transfers_a_model_trained_on_another_mesh(
+    shared_meshes, tiny_model_folder, brush_folder, tmp_path
+):
+    """The tiny model was trained on the ball; it fills spot (mesh N != M)."""
+    source = load_mesh_file(shared_meshes / "spot" / "spot.obj")
+    from stages.geometry.prepare import prepare_mesh
+    from stages.io.mesh_artifact import load_prepared, save_prepared
+
+    save_prepared(tmp_path / "spot", prepare_mesh(source, texture_size=SIZE))
+    spot = load_prepared(tmp_path / "spot").mesh
+    centres = spot.triangles.mean(axis=1)
+    faces = np.flatnonzero(np.linalg.norm(centres - centres[0], axis=1) < 0.1)
+    (tmp_path / "faces.txt").write_text(" ".join(map(str, faces)))
+    params = FillParams(faces=tmp_path / "faces.txt", steps=2, sync_steps=1, renoise_steps=2)
+    out = _run(
+        fill,
+        params,
+        {
+            "mesh": tmp_path / "spot",
+            "model": tiny_model_folder,
+            "brush": brush_folder,
+            "texture": None,
+        },
+        tmp_path,
+        "spot",
+    )
+    cov = read_texture_folder(out["texture"]).coverage
+    assert cov["empty"] == 0.0 and cov["model"] > 0.5
+
+
+def test_fill_params_need_exactly_one_selection(tmp_path):
+    with pytest.raises(ValueError, match=r"give exactly one of faces .* or uv_mask"):
+        FillParams()
+    (tmp_path / "f.txt").write_text("1")
+    with pytest.raises(ValueError, match="give exactly one of faces"):
+        FillParams(faces=tmp_path / "f.txt", uv_mask=tmp_path / "f.txt")
