@@ -75,11 +75,20 @@ def _fmt_eta(seconds: float | None) -> str:
     return f"ETA {h}h{m:02d}m" if h else f"ETA {m}m{s:02d}s"
 
 
+def _left(state: dict | None) -> float | None:
+    """Seconds a running stage still needs, from its own progress (None until it has some)."""
+    if not state or not state.get("total") or not state.get("done"):
+        return None
+    return state["elapsed"] / state["done"] * (state["total"] - state["done"])
+
+
 def _inner(state: dict | None) -> str:
     if not state or not state.get("total"):
         return ""
     metrics = " ".join(f"{k}={v:.4g}" for k, v in state.get("metrics", {}).items())
-    return f"{state.get('desc', '')} {state['done']}/{state['total']} {metrics}".strip()
+    left = _left(state)
+    eta = f"({_fmt_eta(left)[4:]} left)" if left is not None else ""
+    return f"{state.get('desc', '')} {state['done']}/{state['total']} {metrics} {eta}".strip()
 
 
 def _failure_lines(summary: Summary) -> list[str]:
