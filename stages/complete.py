@@ -31,6 +31,9 @@ class CompleteParams(Params):
     batch_targets: int = Field(8, ge=1, description="target patches per batch (paper: 8)")
     batch_references: int = Field(8, ge=1, description="reference patches per batch (paper: 8)")
     steps: int = Field(20, ge=1, description="DDIM steps (paper: 20)")
+    eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM stochasticity (0: deterministic)")
+    anchor_known: bool = Field(True, description="hold predictions to the known pixels each "
+                               "step (RePaint-style)")
     sync_steps: int = Field(8, ge=0, description="first steps fused in UV space (paper: 8)")
     renoise_steps: int = Field(18, ge=1, description="steps after re-noising (paper: 18)")
     min_overlap: float = Field(
@@ -107,7 +110,8 @@ def complete(ctx: Context[CompleteParams]) -> None:
         cameras=CameraSettings(
             resolution=patch, distance=p.camera_distance, density=p.camera_density
         ),
-        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps),
+        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps, p.eta,
+                                    p.anchor_known),
         batch_targets=p.batch_targets,
         batch_references=p.batch_references,
         min_overlap=p.min_overlap,

@@ -38,6 +38,9 @@ class FillParams(Params):
     batch_targets: int = Field(8, ge=1, description="target patches per batch")
     batch_references: int = Field(8, ge=1, description="reference patches per batch")
     steps: int = Field(20, ge=1, description="DDIM steps (paper: 20)")
+    eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM stochasticity (0: deterministic)")
+    anchor_known: bool = Field(False, description="hold predictions to the kept context each "
+                               "step (off: the margin blends the model's own output)")
     sync_steps: int = Field(8, ge=0, description="first steps fused in UV space (paper: 8)")
     renoise_steps: int = Field(18, ge=1, description="steps after re-noising (paper: 18)")
     camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
@@ -131,7 +134,8 @@ def fill(ctx: Context[FillParams]) -> None:
         cameras=CameraSettings(
             resolution=brush.resolution, distance=p.camera_distance, density=p.camera_density
         ),
-        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps),
+        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps, p.eta,
+                                    p.anchor_known),
         batch_targets=p.batch_targets,
         batch_references=p.batch_references,
         blend_margin=p.blend_margin,

@@ -45,6 +45,7 @@ class DiffusionSettings:
     sync_steps: int = 8  # first steps with predictions fused in UV space (0: no synchronisation)
     renoise_steps: int = 18  # steps run per camera after re-noising the fused texture
     eta: float = 0.0  # DDIM stochasticity (0: deterministic)
+    anchor_known: bool = False  # hold the predicted x0 to the targets' known pixels each step
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -160,15 +161,6 @@ class UVFusion:
         return out
 
 
-class _GuidanceReady(Exception):
-    """Raised by the synchronising hook after the last synchronised step: `ddim_sample` has no
-    early exit, and the remaining steps of that run would be thrown away."""
-
-    def __init__(self, x0: torch.Tensor) -> None:
-        super().__init__("guidance ready")
-        self.x0 = x0
-
-
 def synchronised_sample(
     model: Denoiser,
     conditions: Conditions,
@@ -192,59 +184,24 @@ def synchronised_sample(
     from stages.model.sampler import ddim_sample, ddim_timesteps
 
     steps, sync = settings.steps, settings.sync_steps
+    common = {"steps": steps, "eta": settings.eta, "targets": targets,
+              "anchor_known": settings.anchor_known}
     if fuse is None or sync == 0:
-        return ddim_sample(
-            model,
-            conditions,
-            schedule,
-            generator,
-            steps=steps,
-            eta=settings.eta,
-            targets=targets,
-        ).albedo
+        return ddim_sample(model, conditions, schedule, generator, **common).albedo
 
-    def fused(x0: torch.Tensor) -> torch.Tensor:
+    def fused(step: int, t: int, x0: torch.Tensor) -> torch.Tensor:
         images = to_albedo(x0).permute(0, 2, 3, 1).cpu().numpy()
         out = torch.from_numpy(fuse(images)).permute(0, 3, 1, 2).to(x0.device, x0.dtype)
         return to_model_space(out)
 
-    def hook(step: int, t: int, x0: torch.Tensor) -> torch.Tensor:
-        replaced = fused(x0)
-        if step == sync - 1:
-            raise _GuidanceReady(replaced)
-        return replaced
-
     # 1. Synchronised steps; the fused prediction after the last of them is the guidance.
-    guidance = None
-    try:
-        ddim_sample(
-            model,
-            conditions,
-            schedule,
-            generator,
-            steps=steps,
-            eta=settings.eta,
-            targets=targets,
-            x0_hook=hook,
-        )
-    except _GuidanceReady as ready:
-        guidance = ready.x0
-    assert guidance is not None, "the hook raises at step sync_steps - 1 < steps"
+    guidance = ddim_sample(model, conditions, schedule, generator, x0_hook=fused,
+                           stop_step=sync, **common).z0
     # 2. Re-noise the rendered guidance texture and finish per camera.
     start = steps - settings.renoise_steps
     t_start = ddim_timesteps(schedule.num_timesteps, steps)[start]
-    with torch.no_grad():
-        z0 = model.encode(guidance)
-    noise = torch.randn(tuple(z0.shape), generator=generator).to(z0.device, z0.dtype)
-    z_t = schedule.add_noise(z0, noise, t_start)
-    return ddim_sample(
-        model,
-        conditions,
-        schedule,
-        generator,
-        steps=steps,
-        eta=settings.eta,
-        targets=targets,
-        z_t=z_t,
-        start_step=start,
-    ).albedo
+    noise = torch.randn(tuple(guidance.shape), generator=generator).to(guidance.device,
+                                                                      guidance.dtype)
+    z_t = schedule.add_noise(guidance, noise, t_start)
+    return ddim_sample(model, conditions, schedule, generator, z_t=z_t, start_step=start,
+                       **common).albedo

@@ -32,6 +32,7 @@ import torch
 
 from stages.model.batch import Conditions, to_albedo
 from stages.model.denoiser import Denoiser
+from stages.model.losses import min_pool
 from stages.model.schedule import NoiseSchedule
 
 X0Hook = Callable[[int, int, torch.Tensor], torch.Tensor | None]
@@ -70,6 +71,8 @@ def ddim_sample(
     x0_hook: X0Hook | None = None,
     z_t: torch.Tensor | None = None,
     start_step: int = 0,
+    stop_step: int | None = None,
+    anchor_known: bool = False,
 ) -> SampleResult:
     """Denoise the target patches of one batch.
 
@@ -81,6 +84,12 @@ def ddim_sample(
     z_t        : (n_targets, c, h, w) noisy targets at ddim_timesteps(T, steps)[start_step];
                  default pure noise (then start_step must be 0)
     start_step : index of the first DDIM step to run (re-noise-and-finish)
+    stop_step  : stop before this step index and return the last predicted x0 (after the
+                 hook) instead of a sample: the synchronised phase of the applications
+    anchor_known : replace the predicted x0 by the given albedo on the targets' kept pixels
+                 (masks min-pooled to the diffusion resolution) before each update, so the
+                 sample cannot drift away from what is known (RePaint-style anchoring; it keeps
+                 a weakly trained model's colours on the known region's)
     """
     b = conditions.batch_size
     device = conditions.keep.device
@@ -103,7 +112,9 @@ def ddim_sample(
     # 1. Encode the conditions once; the references' clean albedo becomes their fixed input.
     encoded = model.encode_conditions(conditions)
     references = ~targets
-    z_ref = model.encode(conditions.masked_albedo)[references]  # whole batch: never empty
+    z_given = model.encode(conditions.masked_albedo)
+    z_ref = z_given[references]  # whole batch: never empty
+    kept = min_pool(conditions.keep[targets], model.latent_scale) > 0.5 if anchor_known else None
     z_ref = schedule.add_noise(z_ref, _noise(z_ref.shape, generator, device), 1)
     n = int(targets.sum())
     h, w = (s // model.latent_scale for s in conditions.keep.shape[-2:])
@@ -115,7 +126,9 @@ def ddim_sample(
     elif tuple(z_t.shape) != shape:
         raise ValueError(f"z_t must be (n_targets, c, h, w) = {shape}, got {tuple(z_t.shape)}")
 
-    for i in range(start_step, steps):
+    if stop_step is not None and not start_step < stop_step <= steps:
+        raise ValueError(f"stop_step must be in {start_step + 1}..{steps}, got {stop_step}")
+    for i in range(start_step, steps if stop_step is None else stop_step):
         t = timesteps[i]
         t_prev = timesteps[i + 1] if i + 1 < steps else 0
         # 3. Predict v for the whole batch; references sit at t = 1.
@@ -123,9 +136,12 @@ def ddim_sample(
         z_in[targets], z_in[references] = z_t, z_ref
         t_in = torch.where(targets, t, 1).to(torch.int64)
         v = model(z_in, t_in, encoded)[targets]
-        # 4. Predicted clean sample and noise.
+        # 4. Predicted clean sample (anchored to the known pixels) and noise.
         x0 = schedule.x0_from_v(z_t, v, t)
         eps = schedule.eps_from_v(z_t, v, t)
+        if kept is not None:
+            x0 = torch.where(kept, z_given[targets], x0)
+            eps = schedule.eps_from_x0(z_t, x0, t)
         # 5. Let the application replace x0 (synchronised diffusion); keep eps consistent.
         if x0_hook is not None:
             replaced = x0_hook(i, t, model.decode(x0))
@@ -139,7 +155,10 @@ def ddim_sample(
         if sigma > 0:
             z_t = z_t + sigma * _noise(shape, generator, device)
 
-    # 7. After the last step t_prev = 0, so z_t is the clean sample.
+    # 7. After the last step t_prev = 0, so z_t is the clean sample; an early stop returns the
+    #    last (possibly replaced) clean prediction.
+    if stop_step is not None and stop_step < steps:
+        return SampleResult(albedo=to_albedo(model.decode(x0)), z0=x0)
     return SampleResult(albedo=to_albedo(model.decode(z_t)), z0=z_t)
 
 

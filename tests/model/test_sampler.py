@@ -128,3 +128,39 @@ def test_sampling_is_a_function_of_the_generator():
     assert torch.equal(runs[0].z0, runs[1].z0)
     assert not torch.equal(runs[0].z0, runs[2].z0)
     assert runs[0].albedo.min() >= 0 and runs[0].albedo.max() <= 1
+
+
+class _Wrong(Oracle):
+    """Predicts the exact v of a wrong x0 (the true one shifted by +0.5)."""
+
+    def forward(self, z_t, t, conditions):
+        eps = self.schedule.eps_from_x0(z_t, self.x0 + 0.5, t)
+        return self.schedule.v_target(self.x0 + 0.5, eps, t)
+
+
+def test_anchoring_holds_the_kept_pixels_and_only_those():
+    schedule, batch, x0, _ = _setup()
+    wrong = _Wrong(x0, schedule)
+    keep = batch.known.clone()
+    keep[..., 8:] = 0
+    conditions = make_conditions(batch, keep)
+    free = ddim_sample(wrong, conditions, schedule, torch.Generator().manual_seed(0), steps=10)
+    held = ddim_sample(wrong, conditions, schedule, torch.Generator().manual_seed(0), steps=10,
+                       anchor_known=True)
+    kept = keep.bool().expand(-1, 3, -1, -1)
+    torch.testing.assert_close(held.z0[kept], x0[kept], atol=1e-5, rtol=0)
+    assert float((free.z0[kept] - x0[kept]).abs().min()) > 0.4  # unanchored: the wrong x0
+    assert float((held.z0[~kept] - free.z0[~kept]).abs().max()) > 0.0
+
+
+def test_stop_step_returns_the_prediction_at_that_step():
+    schedule, batch, x0, oracle = _setup()
+    conditions = make_conditions(batch, torch.zeros_like(batch.known))
+    seen = []
+    out = ddim_sample(oracle, conditions, schedule, torch.Generator().manual_seed(0), steps=20,
+                      stop_step=8, x0_hook=lambda i, t, x: seen.append(i) or x * 0.5)
+    assert seen == list(range(8)) and len(oracle.calls) == 8
+    torch.testing.assert_close(out.z0, 0.5 * x0, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="stop_step"):
+        ddim_sample(oracle, conditions, schedule, torch.Generator().manual_seed(0), steps=20,
+                    stop_step=0)

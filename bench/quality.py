@@ -1,0 +1,76 @@
+"""The quality benchmark: run dags/benchmark.yaml and print each method's metrics per mesh and
+averaged over meshes (ablations exist for the urchin only, so they average over it alone).
+
+    python bench/quality.py [--store artifacts] [--jobs 2]
+
+A re-run restores what is cached, so the table can be printed again in seconds. The last line is
+one JSON object mapping each method (gloss, gloss_no_geometry, gloss_per_patch_attention, telea,
+fsr, nearest) to its mean swd, ssim_unseen and psnr_unseen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest")
+KEYS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--store", default=os.environ.get("GLOSS_STORE", str(REPO / "artifacts")))
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--dag", default=str(REPO / "dags" / "benchmark.yaml"))
+    args = ap.parse_args()
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", args.dag, "--store",
+                           args.store, "--jobs", str(args.jobs), "--display", "plain"],
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    seconds = time.perf_counter() - start
+    per_mesh: dict[str, dict] = {}
+    for path in sorted((Path(args.store) / "views" / "benchmark").glob("*/evaluate/metrics.json")):
+        per_mesh[path.parts[-3]] = json.loads(path.read_text())["methods"]
+    if not per_mesh:
+        raise SystemExit("no evaluate results: see the run's failures above")
+    print(f"\nbenchmark run: {seconds:.0f} s (exit {proc.returncode}), meshes: "
+          f"{', '.join(per_mesh)}\n")
+    header = f"{'mesh':<10} {'method':<27}" + "".join(f"{k:>14}" for k in KEYS)
+    print(header)
+    for mesh, methods in per_mesh.items():
+        for method in METHODS:
+            if method in methods:
+                values = "".join(f"{_fmt(methods[method].get(k)):>14}" for k in KEYS)
+                print(f"{mesh:<10} {method:<27}{values}")
+    summary = {}
+    print()
+    for method in METHODS:
+        rows = [m[method] for m in per_mesh.values() if method in m]
+        if not rows:
+            continue
+        summary[method] = {k: _mean([r.get(k) for r in rows]) for k in
+                           ("swd", "ssim_unseen", "psnr_unseen")}
+        summary[method]["meshes"] = len(rows)
+        print(f"{'mean':<10} {method:<27}" + "".join(
+            f"{_fmt(_mean([r.get(k) for r in rows])):>14}" for k in KEYS))
+    print(json.dumps(summary))
+
+
+def _mean(values):
+    xs = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    return round(sum(xs) / len(xs), 5) if xs else None
+
+
+def _fmt(value) -> str:
+    return "-" if value is None else f"{value:.4f}"
+
+
+if __name__ == "__main__":
+    main()
