@@ -13,13 +13,13 @@ meshes:
   - path: assets/fish/fish.obj
 stages:
   prepare_mesh: {params: {texture_size: 512}}
-  sample_cameras: {params: {count: 24, resolution: 256}}
+  sample_cameras: {params: {count: 48, resolution: 256}}
   render_controls: {}
-  prompts: {params: {count: 24}}
+  prompts: {params: {count: 48}}
   generate_views: {}
   delight: {}
   backproject: {}
-  build_patches: {params: {patch_size: 32, patches_per_view: 96}}
+  build_patches: {params: {patch_size: 32, patches_per_view: 64}}
   train:    # lr above the paper's 1e-4: a from-scratch model gets only a few thousand CPU steps
     params: &train {steps: 6000, lr: 0.0005, channels: [32, 64, 96], attention_resolutions: [8],
                     eval_every: 500, checkpoint_every: 250}
