@@ -6,10 +6,11 @@ batch size, the DDIM inference time of a 16-patch batch, and the validation loss
 `--val-steps` training steps. The last line is one JSON object with at least
 `cpu_s_per_step_b8_64`, `cpu_s_per_step_b8_32`, `peak_mb_b8_64` and `val_loss_at_500`.
 
-All batches here are synthetic (`synthetic_source`): procedural bumpy patches whose albedo
-follows the geometry. `val_loss_after` takes the training batch source and the eval batches as
-arguments, so the same measurement runs on a mesh's real patches (the smoke mesh's
-`build_patches` shards) by passing a source that reads them.
+The timing batches are synthetic (`synthetic_source`: procedural bumpy patches whose albedo
+follows the geometry). The validation loss is measured on the smoke mesh's real patches: the
+script runs dags/smoke.yaml up to build_patches in a temporary store (or reads `--patches
+FOLDER`, a patch_shards folder) and trains a fresh default-config model on its train split,
+validating on its eval split.
 
 Peak memory on the CPU is the growth of the process's peak resident set over its size before
 the run (the 64^2 run goes first, so its figure is not hidden by an earlier peak); on CUDA it is
@@ -30,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from stages.dataset.shards import PatchShards
 from stages.model.attention import BatchMultiAttention
 from stages.model.batch import PatchBatch, make_conditions
 from stages.model.config import ModelConfig
@@ -196,7 +198,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--steps", type=int, default=6, help="timed steps per configuration")
     parser.add_argument("--val-steps", type=int, default=500, help="training steps before val")
-    parser.add_argument("--val-size", type=int, default=64, help="patch side for the val run")
+    parser.add_argument("--patches", default=None, help="patch_shards folder for the val run "
+                        "(default: build the smoke DAG's in a temporary store)")
     args = parser.parse_args(argv)
     device, config = args.device, ModelConfig()
     prefix = "cpu" if device == "cpu" else device
@@ -220,15 +223,18 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ddim = ddim_seconds(config, 16, 64, 20, device)
     print(f"DDIM 20 steps, 8 targets + 8 references, 64^2: {ddim:.2f} s")
 
-    size = args.val_size
-    eval_source = synthetic_source(8, size, device)
-    eval_batches = [eval_source(torch.Generator().manual_seed(10_000 + i)) for i in range(4)]
-    val = val_loss_after(
-        args.val_steps, synthetic_source(8, size, device), eval_batches,
-        ModelConfig(patch_size=size), TrainSettings(), device=device,
-    )  # fmt: skip
+    shards = PatchShards(args.patches or _smoke_patches())
+    size = shards.patch_size
+    eval_batches = [shards.batch("eval", 1, i, 8).to(device) for i in range(4)]
+
+    def smoke_source(g: torch.Generator) -> PatchBatch:
+        step = int(torch.randint(0, 2**31 - 1, (1,), generator=g))
+        return shards.batch("train", 0, step, 8).to(device)
+
+    val = val_loss_after(args.val_steps, smoke_source, eval_batches,
+                         ModelConfig(patch_size=size), TrainSettings(), device=device)
     print(
-        f"val v-loss after {args.val_steps} steps (batch 8, {size}^2, synthetic): "
+        f"val v-loss after {args.val_steps} steps (batch 8, {size}^2, smoke patches): "
         f"raw {val['raw']:.4f}, EMA {val['ema']:.4f} (step 0: {val['initial']:.4f}; "
         f"{val['train_s']:.0f} s of training)"
     )
@@ -240,7 +246,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"val_loss_at_{args.val_steps}": round(val["raw"], 5),
         f"val_loss_ema_at_{args.val_steps}": round(val["ema"], 5),
         "val_loss_at_0": round(val["initial"], 5),
-        "val_batches": "synthetic",
+        "val_batches": "smoke mesh patches (eval split)",
         f"{prefix}_s_ddim20_b16_64": round(ddim, 3),
         "attention_ms_by_batch": {str(r["batch"]): round(r["batch_ms"], 2) for r in rows},
         "attention_per_patch_ms_by_batch": {
@@ -249,6 +255,19 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     }
     print(json.dumps(result))
     return result
+
+
+def _smoke_patches() -> Path:
+    """Run dags/smoke.yaml up to build_patches in a temporary store; its patch_shards folder."""
+    import subprocess
+    import sys
+    import tempfile
+
+    repo = Path(__file__).resolve().parents[1]
+    store = Path(tempfile.mkdtemp(prefix="gloss-bench-train-"))
+    subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(repo / "dags/smoke.yaml"),
+                    "build_patches", "--store", str(store), "-q"], check=True, cwd=repo)
+    return store / "views" / "smoke" / "urchin" / "build_patches" / "patch_shards"
 
 
 def _sync(device: str) -> None:

@@ -57,22 +57,28 @@ class _Eta:
         if node.state == "ran":
             self.seconds[node.instance.name].append(node.seconds)
 
-    def eta(self) -> float | None:
-        total, known = 0.0, False
+    def eta(self) -> tuple[float, bool] | None:
+        """(seconds, complete): complete is False while some pending stage has no timing yet
+        (the estimate is then a lower bound)."""
+        total, known, complete = 0.0, False, True
         for name, count in self.pending.items():
             times = self.seconds.get(name)
             if count and times:
                 total += count * sum(times) / len(times)
                 known = True
-        return total / self.slots if known else None
+            elif count:
+                complete = False
+        return (total / self.slots, complete) if known else None
 
 
-def _fmt_eta(seconds: float | None) -> str:
-    if seconds is None:
+def _fmt_eta(eta: tuple[float, bool] | float | None) -> str:
+    if eta is None:
         return "ETA ?"
+    seconds, complete = eta if isinstance(eta, tuple) else (eta, True)
     m, s = divmod(int(seconds), 60)
     h, m = divmod(m, 60)
-    return f"ETA {h}h{m:02d}m" if h else f"ETA {m}m{s:02d}s"
+    text = f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+    return f"ETA {text}" if complete else f"ETA >{text}"
 
 
 def _left(state: dict | None) -> float | None:
@@ -87,7 +93,7 @@ def _inner(state: dict | None) -> str:
         return ""
     metrics = " ".join(f"{k}={v:.4g}" for k, v in state.get("metrics", {}).items())
     left = _left(state)
-    eta = f"({_fmt_eta(left)[4:]} left)" if left is not None else ""
+    eta = f"({_fmt_eta(left).removeprefix('ETA ')} left)" if left is not None else ""
     return f"{state.get('desc', '')} {state['done']}/{state['total']} {metrics} {eta}".strip()
 
 

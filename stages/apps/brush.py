@@ -24,10 +24,8 @@ The brush artifact is a folder (this module's only file I/O, with `read_material
 
 from __future__ import annotations
 
-import json
 import os
 import re
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,7 +45,6 @@ FORMAT = "gloss.brush"
 VERSION = 1
 SOURCES = ("view", "material", "mesh")
 REFERENCE_SIZE = 64  # side of the stored reference image
-_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _ARRAYS = ("albedo", "known", "coverage", "normals", "positions")
 
 
@@ -382,20 +379,14 @@ def check_faces(faces: Sequence[int] | np.ndarray, n_faces: int) -> np.ndarray:
 
 def save_brush(folder: str | os.PathLike, brush: Brush) -> None:
     """Write `brush` into `folder` (created if missing): patches.npz and brush.json."""
-    from stages.io.atomic import atomic_path
+    from stages.io.artifacts import write_json, write_npz
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(brush, name) for name in (*_ARRAYS, "reference")}
     if brush.material is not None:
         arrays["material"] = brush.material
-    path = folder / "patches.npz"
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
-        for name in sorted(arrays):
-            member = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
-            member.external_attr = 0o644 << 16
-            with archive.open(member, "w", force_zip64=True) as out:
-                np.lib.format.write_array(out, np.ascontiguousarray(arrays[name]))
+    write_npz(folder / "patches.npz", arrays)
     meta = {
         "format": FORMAT,
         "version": VERSION,
@@ -405,27 +396,15 @@ def save_brush(folder: str | os.PathLike, brush: Brush) -> None:
         "has_material": brush.material is not None,
         "info": brush.info,
     }
-    with atomic_path(folder / "brush.json") as tmp:
-        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_json(folder / "brush.json", meta)
 
 
 def load_brush(folder: str | os.PathLike) -> Brush:
     """Read a brush folder written by `save_brush`."""
+    from stages.io.artifacts import read_npz, read_versioned_json
     folder = Path(folder)
-    meta_path = folder / "brush.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(
-            f"{folder} holds no brush ({meta_path.name} missing): make one with the make_brush "
-            "stage"
-        )
-    meta = json.loads(meta_path.read_text())
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise ValueError(
-            f"{meta_path} is {meta.get('format')} version {meta.get('version')}, expected "
-            f"{FORMAT} version {VERSION}: rebuild the brush with this version of the pipeline"
-        )
-    with np.load(folder / "patches.npz", allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in npz.files}
+    meta = read_versioned_json(folder / "brush.json", FORMAT, VERSION, "brush", "make_brush")
+    arrays = read_npz(folder / "patches.npz")
     return Brush(
         **{name: arrays[name] for name in (*_ARRAYS, "reference")},
         material=arrays.get("material"),

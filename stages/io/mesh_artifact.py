@@ -10,20 +10,15 @@ A folder with three files:
 
 from __future__ import annotations
 
-import json
 import os
-import zipfile
 from pathlib import Path
-
-import numpy as np
 
 from stages.geometry.mesh import Mesh
 from stages.geometry.prepare import OriginalPart, PreparedMesh, Tile
-from stages.io.atomic import atomic_path
+from stages.io.artifacts import read_json, read_npz, read_versioned_json, write_json, write_npz
 
 FORMAT = "gloss.prepared_mesh"
 VERSION = 1
-_ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # the earliest time zip can store
 
 
 def save_prepared(path_dir: str | os.PathLike, prepared: PreparedMesh) -> None:
@@ -45,7 +40,7 @@ def save_prepared(path_dir: str | os.PathLike, prepared: PreparedMesh) -> None:
     for i, part in enumerate(prepared.parts):
         for name in ("vertices", "faces", "uv", "face_tile"):
             arrays[f"part{i}_{name}"] = getattr(part, name)
-    _write_npz(folder / "arrays.npz", arrays)
+    write_npz(folder / "arrays.npz", arrays)
     metadata = {
         "format": FORMAT,
         "version": VERSION,
@@ -66,27 +61,16 @@ def save_prepared(path_dir: str | os.PathLike, prepared: PreparedMesh) -> None:
             for t in prepared.tiles
         ],
     }
-    _write_json(folder / "prepared.json", metadata)
-    _write_json(folder / "report.json", prepared.report)
+    write_json(folder / "prepared.json", metadata)
+    write_json(folder / "report.json", prepared.report)
 
 
 def load_prepared(path_dir: str | os.PathLike) -> PreparedMesh:
     """Read a folder written by `save_prepared`."""
     folder = Path(path_dir)
-    meta_path = folder / "prepared.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(
-            f"{folder} holds no prepared mesh ({meta_path.name} missing): run the prepare_mesh "
-            "stage first"
-        )
-    metadata = json.loads(meta_path.read_text())
-    if metadata.get("format") != FORMAT or metadata.get("version") != VERSION:
-        raise ValueError(
-            f"{meta_path} is {metadata.get('format')} version {metadata.get('version')}, expected "
-            f"{FORMAT} version {VERSION}: re-run prepare_mesh with this version of the pipeline"
-        )
-    with np.load(folder / "arrays.npz", allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in npz.files}
+    metadata = read_versioned_json(folder / "prepared.json", FORMAT, VERSION, "prepared mesh",
+                                   "prepare_mesh")
+    arrays = read_npz(folder / "arrays.npz")
     mesh = Mesh(
         arrays["mesh_vertices"],
         arrays["mesh_faces"],
@@ -126,22 +110,6 @@ def load_prepared(path_dir: str | os.PathLike) -> PreparedMesh:
         arrays.get("texture"),
         metadata["up_axis"],
         metadata["meters_per_unit"],
-        json.loads((folder / "report.json").read_text()),
+        read_json(folder / "report.json"),
         metadata["texture_size"],
     )
-
-
-def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """np.savez-compatible archive with fixed member order and timestamps."""
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
-        for name in sorted(arrays):
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
-            info.external_attr = 0o644 << 16
-            with archive.open(info, "w", force_zip64=True) as member:
-                array = np.ascontiguousarray(arrays[name])
-                np.lib.format.write_array(member, array, allow_pickle=False)
-
-
-def _write_json(path: Path, data: dict) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")

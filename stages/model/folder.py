@@ -12,7 +12,6 @@ A folder with two files:
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,6 +39,7 @@ def save_denoiser(
     sample with already in place, e.g. inside `ema.applied(model)`) and its schedule."""
     from safetensors.torch import save_file
 
+    from stages.io.artifacts import write_json
     from stages.io.atomic import atomic_path
 
     folder = Path(folder)
@@ -57,8 +57,7 @@ def save_denoiser(
         "schedule": {"num_timesteps": num_timesteps, "beta_min": beta_min, "beta_max": beta_max},
         "training": training or {},
     }
-    with atomic_path(folder / "config.json") as tmp:
-        tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    write_json(folder / "config.json", meta)
 
 
 def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
@@ -96,15 +95,6 @@ def load_schedule(folder: str | os.PathLike) -> NoiseSchedule:
 
 
 def _read_config(folder: Path) -> dict[str, Any]:
-    path = folder / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{folder} holds no model (config.json missing): pass the train stage's model folder"
-        )
-    meta = json.loads(path.read_text())
-    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
-        raise ValueError(
-            f"{path} is {meta.get('format')} version {meta.get('version')}, expected {FORMAT} "
-            f"version {VERSION}: re-run the train stage with this version of the pipeline"
-        )
-    return meta
+    from stages.io.artifacts import read_versioned_json
+
+    return read_versioned_json(folder / "config.json", FORMAT, VERSION, "model", "train")
