@@ -4,13 +4,11 @@ steps, on artifacts in the upstream formats."""
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipeline import Context, MeshEntry
 from stages.apps.artifacts import read_texture_folder
 from stages.apps.brush import load_brush
 from stages.complete import CompleteParams, complete
@@ -20,31 +18,14 @@ from stages.io.mesh_files import load_mesh_file
 from stages.make_brush import MakeBrushParams, make_brush
 from tests.apps.scenes import bumpy_ball, true_texture
 from tests.apps.upstream import write_prepared, write_view_artifacts
+from tests.runstage import run_stage
 
 SIZE = 64  # texture side
 FAST = {"steps": 4, "sync_steps": 2, "renoise_steps": 3}
 
 
 def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> dict[str, Path]:
-    outputs = {}
-    for out, filename in stage.outputs.items():
-        outputs[out] = tmp / name / filename.rstrip("/")
-        if filename.endswith("/"):
-            outputs[out].mkdir(parents=True)
-        else:
-            outputs[out].parent.mkdir(parents=True, exist_ok=True)
-    ctx = Context(
-        params=params,
-        inputs=inputs,
-        outputs=outputs,
-        mesh=MeshEntry("m"),
-        meshes=[],
-        seed=seed,
-        scratch_dir=tmp / name / "scratch",
-        log=logging.getLogger(name),
-    )
-    stage.fn(ctx)
-    return outputs
+    return run_stage(stage, params, inputs, tmp / name, seed=seed)
 
 
 @pytest.fixture(scope="module")

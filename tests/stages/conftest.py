@@ -34,4 +34,4 @@ def run_smoke(store_root: Path, targets: list[str]) -> Smoke:
 @pytest.fixture(scope="session")
 def smoke_data(tmp_path_factory) -> Smoke:
     """The smoke DAG up to build_patches, in a fresh store."""
-    return run_smoke(tmp_path_factory.mktemp("smoke_data"), ["build_patches", "export"])
+    return run_smoke(tmp_path_factory.mktemp("smoke_data"), ["build_patches"])
