@@ -61,8 +61,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         executor.shutdown()
     if not args.quiet:
-        sinks = [n for n in runner.plan.nodes if n.outputs and not any(
-            n in m.upstream() for m in runner.plan.nodes)]
+        used = {id(d) for m in runner.plan.nodes for d in m.upstream()}
+        sinks = [n for n in runner.plan.nodes if n.outputs and id(n) not in used]
         if sinks and len(sinks) <= 12:
             print("outputs:")
             for node in sinks:
