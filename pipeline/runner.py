@@ -167,11 +167,21 @@ class Runner:
         stopping = False
         self.display.start(self.plan.nodes)
 
+        last_save = time.monotonic()
+
         def finish(node: Node) -> None:
+            nonlocal last_save
             sorter.done(node)
             self.display.node_done(node)
             if node.state == "failed":
                 summary.failures.append(node)
+            if node.state == "ran":  # results of a long batch are readable as they come
+                for record in node.outputs.values():
+                    self.store.update_view(self.dag.name, node.mesh_id, node.instance.name,
+                                           record["file"].rstrip("/"), record)
+                if time.monotonic() - last_save > 30:
+                    self._save_state()
+                    last_save = time.monotonic()
 
         while sorter.is_active():
             for node in sorter.get_ready():
