@@ -22,7 +22,8 @@ class DelitView:
     valid           : False when the view could not be de-lit (too few pixels, degenerate
                       normals); albedo is then zero and confidence zero
     shading         : (H, W, 3) float32 linear shading the image was divided by, or None
-    sh_coefficients : (9, 3) float32 irradiance SH coefficients per RGB channel, or None
+    sh_coefficients : (9, 3) float32 irradiance SH coefficients per RGB channel (equal columns for
+                      the grey `sh` fit), or None
     roughness       : (H, W) float32 in [0, 1], or None
     metallic        : (H, W) float32 in [0, 1], or None
     """

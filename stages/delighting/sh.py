@@ -1,25 +1,33 @@
 """Default de-lighting: fit 2nd-order spherical-harmonic shading to a view with known normals,
 robustly, and divide it out.
 
-Model: image = albedo x shading(normal) per RGB channel, with shading(n) = sh_basis(n) @ c, nine
-coefficients per channel (Ramamoorthi & Hanrahan 2001: order 2 holds about 99% of the energy of
-diffuse irradiance). The fit uses every masked pixel that is neither clipped nor nearly black.
-Where the fit is right, log(image / fit) is log(albedo) up to a constant, so pixels of one albedo
-form a tight cluster; the fit is iteratively reweighted (Tukey biweight of each pixel's distance
-from the densest, brightness-weighted cluster), so regions whose albedo differs from the dominant
-one drop out instead of bending the shading, and dark regions (least information) do not lead.
+Model: image = albedo x shading(normal), with one grey shading for the three channels,
+shading(n) = sh_basis(n) @ c, nine coefficients (Ramamoorthi & Hanrahan 2001: order 2 holds about
+99% of the energy of diffuse irradiance), fitted to the luminance. One shading for all channels is
+the classic intrinsic-image assumption (Retinex): a per-channel fit is ill-posed on saturated
+albedo, where one channel is nearly black and its fit follows the texture instead of the light
+(on the smoke urchin's 24 views a per-channel fit left four views with a mean albedo error of
+0.14, worse than the lit image; the grey fit's worst view is 0.04). The fit uses every masked
+pixel that is neither clipped nor nearly black. Where the fit is right, log(image / fit) is
+log(albedo) up to a constant, so pixels of one albedo form a tight cluster; the fit is
+iteratively reweighted (Tukey biweight of each pixel's distance from the densest,
+brightness-weighted cluster), so regions whose albedo differs from the dominant one drop out
+instead of bending the shading, and dark regions (least information) do not lead.
 
 Albedo scale: the image alone cannot tell a dark object under bright light from a bright one under
-dim light, nor tinted light from tinted albedo. The fitted shading is therefore scaled per channel
-so that its maximum over the fit's inliers (robust weight > 0.5) is 1: the best-lit visible part
-of the view shows its albedo, and the light there is white. `stages.views.procedural.draw_lighting`
-normalises its lights the same way (brightest irradiance over the sphere 1 per channel), so
-procedural views de-light to their true albedo whenever the brightest direction faces the camera.
+dim light, nor tinted light from tinted albedo. The fitted shading is therefore scaled so that its
+99th percentile over the fit's inliers (robust weight > 0.5) is 1: the best-lit visible part of
+the view shows its albedo, and the light is white (a percentile, not the maximum, so an overshoot
+of the fit at a few grazing normals does not brighten the whole albedo). `stages.views.procedural.
+draw_lighting` normalises its lights the same way (brightest irradiance over the sphere 1 per
+channel), so procedural views de-light to their true albedo, within about 1%, whenever the
+brightest direction faces the camera.
 
-Limits: the model is Lambertian. Specular highlights stay in the albedo (brighter), and a strong,
-broad highlight on a dark albedo can capture the fit; smooth albedo variation that is a function
-of the normal alone (e.g. darker towards the bottom of a sphere) is indistinguishable from
-lighting and is removed with it.
+Limits: the model is Lambertian and its light has one colour: lights of different colours from
+different directions leave their colour variation in the albedo. Specular highlights stay in the
+albedo (brighter), and a strong, broad highlight on a dark albedo can capture the fit; smooth
+albedo variation that is a function of the normal alone (e.g. darker towards the bottom of a
+sphere) is indistinguishable from lighting and is removed with it.
 """
 
 from __future__ import annotations
@@ -128,8 +136,9 @@ def delight_sh(
     brightness = luminance(values)
     weights = np.ones(len(values))
     for _ in range(iterations):
-        coefficients = _weighted_fit(basis, values, weights)
-        ratio = np.log(values + 1e-6) - np.log(np.maximum(basis @ coefficients, 1e-6))
+        coefficients = _weighted_fit(basis, brightness, weights)
+        fitted = np.maximum(basis @ coefficients, 1e-6)[:, None]
+        ratio = np.log(values + 1e-6) - np.log(fitted)
         distance = np.linalg.norm(ratio - _dominant_mode(ratio, brightness, bandwidth), axis=1)
         near = distance[distance < 3 * bandwidth]
         scale = max(1.4826 * np.median(near) if len(near) else np.inf, scale_floor)
@@ -141,13 +150,13 @@ def delight_sh(
             break
     if weights.sum() < min_pixels:
         return _invalid(h, w)
-    coefficients = _weighted_fit(basis, values, weights)
+    coefficients = _weighted_fit(basis, brightness, weights)
 
-    # 3. Fix the scale: the fitted shading's per-channel maximum over the inliers is 1.
-    peak = (basis[weights > 0.5] @ coefficients).max(axis=0)
-    if np.any(peak <= 0):
+    # 3. Fix the scale: the fitted shading's 99th percentile over the inliers is 1.
+    peak = np.percentile(basis[weights > 0.5] @ coefficients, 99)
+    if peak <= 0:
         return _invalid(h, w)
-    coefficients = coefficients / peak
+    coefficients = np.repeat((coefficients / peak)[:, None], 3, axis=1)
     shading = np.zeros_like(image)
     shading[mask] = np.maximum(sh_basis(unit[mask]) @ coefficients, 0.0)
 
@@ -185,7 +194,7 @@ def _dominant_mode(ratio: np.ndarray, brightness: np.ndarray, bandwidth: float) 
 
 
 def _weighted_fit(basis: np.ndarray, values: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """(9, 3) ridge-stabilised weighted least-squares coefficients (a tiny ridge keeps narrow
+    """(9,) ridge-stabilised weighted least-squares coefficients (a tiny ridge keeps narrow
     normal ranges, e.g. a flat view, solvable; their unseen directions are never evaluated)."""
     bw = basis * weights[:, None]
     gram = bw.T @ basis

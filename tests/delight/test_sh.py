@@ -36,9 +36,10 @@ def _sh_light(sh: np.ndarray) -> Lighting:
     )
 
 
-# Pure 2nd-order light, brightest towards the camera and up, slightly warm.
+# Pure 2nd-order light, brightest towards the camera and up, one colour (the grey fit's model;
+# `normalise_lighting` scales each channel's peak to 1, so a uniform tint would cancel anyway).
 SH = np.zeros((9, 3))
-SH[0] = [1.0, 0.95, 0.9]
+SH[0] = 1.0
 SH[1], SH[2], SH[3] = 0.25, 0.45, -0.15
 SH[4], SH[6], SH[8] = 0.05, -0.04, 0.03
 
@@ -93,11 +94,12 @@ def test_albedo_edges_do_not_bias_the_fit(sphere_view):
     robust = delight_sh(image, sphere_view.normals, m)
     basis = sh_basis(sphere_view.normals[m])
     plain_shading = basis @ np.linalg.lstsq(basis, image[m], rcond=None)[0]
-    plain = np.clip(image[m] / (plain_shading / plain_shading.max(axis=0)), 0, 1)
+    plain = np.clip(image[m] / (plain_shading / np.percentile(plain_shading, 99, axis=0)), 0, 1)
     robust_error = np.abs(robust.albedo[m] - albedo[m]).mean()
-    # The residual error is the scale: the brightest normal lies outside the dominant region.
-    assert robust_error < 0.005
-    assert np.abs(plain - albedo[m]).mean() > 10 * robust_error
+    # The residual error is the scale (the 99th-percentile rule, and the brightest normal lies
+    # outside the dominant region): 0.0066 measured.
+    assert robust_error < 0.01
+    assert np.abs(plain - albedo[m]).mean() > 5 * robust_error  # 0.052 measured
 
 
 @pytest.mark.parametrize("make_albedo", [_piecewise_albedo, _procedural_albedo])
@@ -118,6 +120,26 @@ def test_delit_error_is_at_least_3x_lower_than_the_lit_images(sphere_view, make_
     ratio = np.mean(lit_errors) / np.mean(delit_errors)
     assert ratio >= 3.0, f"pooled error ratio {ratio:.2f}"
     assert min(np.array(lit_errors) / np.array(delit_errors)) > 1.5
+
+
+def test_saturated_albedo_is_delit_in_every_view(sphere_view):
+    """Regression: a per-channel fit followed the texture in a channel that is nearly black
+    (four of the smoke urchin's 24 views came out worse than the lit image). Orange noise albedo
+    whose blue channel (0.005-0.065) carries its own texture, under eight drawn lightings: every
+    view's de-lit error stays below 0.025 (the per-channel fit reached 0.048 in view 3; the grey
+    fit's worst is about 0.015)."""
+    m, normals = sphere_view.mask, sphere_view.normals
+    t, t2 = (np.clip(fbm(noise_field(seed), normals.reshape(-1, 3) * scale, octaves=4)
+                     .reshape(m.shape) * 0.5 + 0.5, 0, 1) for seed, scale in [(3, 4), (9, 6)])
+    albedo = np.dstack([0.6 + 0.3 * t, 0.1 + 0.3 * t, 0.005 + 0.06 * t2]) * m[..., None]
+    for seed in range(8):
+        lighting = draw_lighting(np.random.default_rng(200 + seed), toward=np.array([0, 0, 1.0]))
+        lighting = dataclasses.replace(lighting, specular=0.0)
+        image = shade(albedo, normals, sphere_view.view_dirs, m, lighting, 0.0)
+        delit = delight_sh(image, normals, m)
+        lit_error = np.abs(image[m] - albedo[m]).mean()
+        delit_error = np.abs(delit.albedo[m] - albedo[m]).mean()
+        assert delit.valid and delit_error < min(0.025, lit_error / 2), (seed, delit_error)
 
 
 def test_confidence_is_zero_in_deep_shadow_on_clipped_pixels_and_off_the_mask(sphere_view):
