@@ -1,6 +1,6 @@
 # The main job (`make demo`) and CI's end-to-end check: a small procedural urchin from nothing
 # to a completed, evaluated and exported texture, with smoke-sized settings (256^2 texture,
-# 8 views, 32 px patches, a short CPU training, one test view).
+# 24 views at 128 px, 32 px patches, a short CPU training, one test view).
 name: smoke
 seed: 0
 meshes:

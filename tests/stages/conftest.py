@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 
 from pipeline.dag import load_dag
 from pipeline.executors import InlineExecutor
@@ -12,6 +13,12 @@ from pipeline.runner import Runner
 from pipeline.store import Store
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def smoke_params(stage: str) -> dict:
+    """The parameters dags/smoke.yaml sets for `stage` (the tests follow the DAG's sizes)."""
+    dag = yaml.safe_load((REPO / "dags" / "smoke.yaml").read_text())
+    return dag["stages"][stage].get("params", {})
 
 
 class Smoke:

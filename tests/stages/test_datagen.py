@@ -7,12 +7,17 @@ import json
 
 import numpy as np
 
+from stages.build_patches import BuildPatchesParams
 from stages.dataset.shards import PatchShards
 from stages.io.artifacts import read_cameras, read_split
 from stages.io.images import read_image
 from stages.io.mesh_artifact import load_prepared
+from stages.sample_cameras import SampleCamerasParams
 
-from .conftest import run_smoke
+from .conftest import run_smoke, smoke_params
+
+PATCHES = BuildPatchesParams(**smoke_params("build_patches"))
+PATCH, C = PATCHES.patch_size, PATCHES.patch_size // 2  # side and centre pixel
 
 
 def test_every_view_has_ground_truth_and_delighting_beats_the_lit_image(smoke_data):
@@ -61,19 +66,22 @@ def test_shards_are_readable_with_the_documented_shapes_and_frames(smoke_data):
     assert not {e["view"] for e in shards.views("eval")} & set(split["test"])
     view = shards.load_view(train[0]["shard"])
     n = train[0]["count"]
-    assert view.albedo.shape == (n, 64, 64, 3) and view.known.shape == (n, 64, 64)
-    assert view.normals.shape == view.positions.shape == (n, 64, 64, 3)
-    assert view.reference.shape == (64, 64, 3)
+    assert view.albedo.shape == (n, PATCH, PATCH, 3) and view.known.shape == (n, PATCH, PATCH)
+    assert view.normals.shape == view.positions.shape == (n, PATCH, PATCH, 3)
+    assert view.reference.shape == (PATCHES.reference_size, PATCHES.reference_size, 3)
     assert set(np.unique(view.known)) <= {0.0, 1.0} and (view.known <= view.coverage).all()
     assert (view.albedo[view.known == 0] == 0).all()
-    # Centre pixel: normal faces the camera, relative position is zero.
-    centre = view.coverage[:, 32, 32] > 0
+    # Centre: the normal faces the camera and positions are relative to the centre pixel's point.
+    # The camera sits on the interpolated normal at the sampled point, on the optical axis, which
+    # passes through the corner of the four centre pixels: their mean normal faces the camera up
+    # to the surface's curvature across one pixel (median 0.005 measured at 32 px).
+    centre = (view.coverage[:, C - 1:C + 1, C - 1:C + 1] > 0).all(axis=(1, 2))
     assert centre.mean() > 0.8
-    # (the camera sits on the interpolated normal at the sampled point; pixel (32, 32) is half a
-    # pixel off that axis, so on the urchin's curved spines it deviates by a little)
-    deviation = np.linalg.norm(view.normals[centre, 32, 32] - [0, 0, 1], axis=1)
+    normal = view.normals[centre, C - 1:C + 1, C - 1:C + 1].astype(np.float64).mean(axis=(1, 2))
+    deviation = np.linalg.norm(normal / np.linalg.norm(normal, axis=1, keepdims=True) - [0, 0, 1],
+                               axis=1)
     assert np.median(deviation) < 0.01 and deviation.max() < 0.1
-    assert np.abs(view.positions[centre, 32, 32]).max() < 1e-3
+    assert np.abs(view.positions[centre, C, C]).max() < 1e-3
     norms = np.linalg.norm(view.normals[view.coverage > 0], axis=-1)
     assert np.allclose(norms, 1, atol=2e-3)  # float16 storage
     known = view.known.sum(axis=(1, 2)) / np.maximum(view.coverage.sum(axis=(1, 2)), 1)
@@ -88,7 +96,7 @@ def test_a_batch_comes_from_one_view_and_depends_on_seed_and_step_only(smoke_dat
         assert shard.startswith("train/") and len(picks) == 8
     a = shards.batch("train", 7, 3, 8)
     b = PatchShards(folder).batch("train", 7, 3, 8)
-    assert a.albedo.shape == (8, 3, 64, 64)
+    assert a.albedo.shape == (8, 3, PATCH, PATCH)
     assert all(np.array_equal(getattr(a, f), getattr(b, f))
                for f in ("albedo", "known", "normals", "positions", "reference"))
     assert {shards.choose("train", 7, s, 8)[0] for s in range(40)} != 1  # several views used
@@ -106,8 +114,10 @@ def test_same_seed_gives_identical_bytes(smoke_data, tmp_path):
 def test_cameras_and_split(smoke_data):
     cameras = read_cameras(smoke_data.path("sample_cameras", "cameras"))
     split = read_split(smoke_data.path("sample_cameras", "split"))
-    assert len(cameras) == 8
+    p = SampleCamerasParams(**smoke_params("sample_cameras"))
+    assert len(cameras) == p.count
     assert sorted(split["train"] + split["eval"] + split["test"]) == sorted(cameras)
-    assert len(split["test"]) == 1 and len(split["eval"]) == 1
+    assert len(split["test"]) == max(1, round(p.count * p.test_fraction))
+    assert len(split["eval"]) == max(1, round(p.count * p.eval_fraction))
     for cam in cameras.values():
         assert abs(np.linalg.norm(cam.position) - np.sqrt(3) / 2 / np.sin(cam.fov_y / 2)) < 1e-9
