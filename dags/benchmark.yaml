@@ -1,7 +1,7 @@
 # The quality benchmark (bench/quality.py runs it and prints the table): three procedural meshes
 # with strong geometric self-similarity and the bundled fish, each trained for a few thousand
 # CPU steps and completed from one test view, evaluated against UV-space baselines; the two model
-# ablations (no geometry conditioning, per-patch attention) on the urchin. About 2 hours on 2
+# ablations (no geometry conditioning, per-patch attention) on the urchin. About 75 minutes on 2
 # CPU cores.
 name: benchmark
 seed: 0
@@ -21,7 +21,7 @@ stages:
   backproject: {}
   build_patches: {params: {patch_size: 32, patches_per_view: 64}}
   train:    # lr above the paper's 1e-4: a from-scratch model gets only a few thousand CPU steps
-    params: &train {steps: 6000, lr: 0.0005, channels: [32, 64, 96], attention_resolutions: [8],
+    params: &train {steps: 3000, lr: 0.0005, channels: [32, 64, 96], attention_resolutions: [8],
                     eval_every: 500, checkpoint_every: 250}
   train_no_geometry: {stage: train, params: {<<: *train, geometry: false}, meshes: [urchin]}
   train_per_patch: {stage: train, params: {<<: *train, attention: per_patch}, meshes: [urchin]}
