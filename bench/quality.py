@@ -1,9 +1,11 @@
 """The quality benchmark: run dags/benchmark.yaml and print each method's metrics per mesh and
 averaged over meshes (ablations exist for the urchin only, so they average over it alone).
 
-    python bench/quality.py [--store artifacts] [--jobs 2]
+    python bench/quality.py [--store artifacts] [--jobs 2] [--figure PATH]
 
-A re-run restores what is cached, so the table can be printed again in seconds. The last line is
+A re-run restores what is cached, so the table can be printed again in seconds. It also writes
+one picture of every mesh's methods seen from the side opposite its test view (each evaluate
+report's figure side by side; default <store>/views/benchmark/opposite_sides.png). The last line is
 one JSON object mapping each method (gloss, gloss_no_geometry, gloss_per_patch_attention, telea,
 fsr, nearest) to its mean swd, ssim_unseen and psnr_unseen.
 """
@@ -29,6 +31,7 @@ def main() -> None:
     ap.add_argument("--store", default=os.environ.get("GLOSS_STORE", str(REPO / "artifacts")))
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--dag", default=str(REPO / "dags" / "benchmark.yaml"))
+    ap.add_argument("--figure", help="where to write the opposite-side picture")
     args = ap.parse_args()
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", args.dag, "--store",
@@ -49,6 +52,9 @@ def main() -> None:
             if method in methods:
                 values = "".join(f"{_fmt(methods[method].get(k)):>14}" for k in KEYS)
                 print(f"{mesh:<10} {method:<27}{values}")
+    figure = _opposite_sides(Path(args.store) / "views" / "benchmark",
+                             Path(args.figure) if args.figure else None)
+    print(f"\nopposite-side renders of every mesh: {figure}")
     summary = {}
     print()
     for method in METHODS:
@@ -61,6 +67,18 @@ def main() -> None:
         print(f"{'mean':<10} {method:<27}" + "".join(
             f"{_fmt(_mean([r.get(k) for r in rows])):>14}" for k in KEYS))
     print(json.dumps(summary))
+
+
+def _opposite_sides(views: Path, path: Path | None) -> Path:
+    """Each mesh's evaluate figure of the methods from the opposite side, side by side."""
+    import cv2
+
+    from stages.figures import contact_sheet, save_png
+
+    figures = sorted(views.glob("*/evaluate/report/*opposite_side*.png"))
+    images = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in figures]
+    sheet = contact_sheet(images, [f.parts[-4] for f in figures], cols=len(images), tile=400)
+    return save_png(path or views / "opposite_sides.png", sheet)
 
 
 def _mean(values):
