@@ -1,7 +1,7 @@
 # The quality benchmark (bench/quality.py runs it and prints the table): three procedural meshes
 # with strong geometric self-similarity and the bundled fish, each trained for a few thousand
 # CPU steps and completed from one test view, evaluated against UV-space baselines; the two model
-# ablations (no geometry conditioning, per-patch attention) on the urchin. About 75 minutes on 2
+# ablations (no geometry conditioning, per-patch attention) on the urchin. About an hour on 2
 # CPU cores.
 name: benchmark
 seed: 0
