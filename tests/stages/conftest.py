@@ -5,20 +5,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import yaml
 
 from pipeline.dag import load_dag
 from pipeline.executors import InlineExecutor
 from pipeline.runner import Runner
+from pipeline.stage import Params
 from pipeline.store import Store
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def smoke_params(stage: str) -> dict:
-    """The parameters dags/smoke.yaml sets for `stage` (the tests follow the DAG's sizes)."""
-    dag = yaml.safe_load((REPO / "dags" / "smoke.yaml").read_text())
-    return dag["stages"][stage].get("params", {})
+def smoke_params(instance: str) -> Params:
+    """The parameters the smoke DAG gives `instance` on its mesh (the tests follow its sizes)."""
+    return load_dag(REPO / "dags" / "smoke.yaml").params_for(instance, "urchin")
 
 
 class Smoke:

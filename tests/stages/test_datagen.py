@@ -7,16 +7,14 @@ import json
 
 import numpy as np
 
-from stages.build_patches import BuildPatchesParams
 from stages.dataset.shards import PatchShards
 from stages.io.artifacts import read_cameras, read_split
 from stages.io.images import read_image
 from stages.io.mesh_artifact import load_prepared
-from stages.sample_cameras import SampleCamerasParams
 
 from .conftest import run_smoke, smoke_params
 
-PATCHES = BuildPatchesParams(**smoke_params("build_patches"))
+PATCHES = smoke_params("build_patches")
 PATCH, C = PATCHES.patch_size, PATCHES.patch_size // 2  # side and centre pixel
 
 
@@ -114,7 +112,7 @@ def test_same_seed_gives_identical_bytes(smoke_data, tmp_path):
 def test_cameras_and_split(smoke_data):
     cameras = read_cameras(smoke_data.path("sample_cameras", "cameras"))
     split = read_split(smoke_data.path("sample_cameras", "split"))
-    p = SampleCamerasParams(**smoke_params("sample_cameras"))
+    p = smoke_params("sample_cameras")
     assert len(cameras) == p.count
     assert sorted(split["train"] + split["eval"] + split["test"]) == sorted(cameras)
     assert len(split["test"]) == max(1, round(p.count * p.test_fraction))
