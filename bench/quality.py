@@ -71,12 +71,11 @@ def main() -> None:
 
 def _opposite_sides(views: Path, path: Path | None) -> Path:
     """Each mesh's evaluate figure of the methods from the opposite side, side by side."""
-    import cv2
-
     from stages.figures import contact_sheet, save_png
+    from stages.io.images import read_image
 
     figures = sorted(views.glob("*/evaluate/report/*opposite_side*.png"))
-    images = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in figures]
+    images = [read_image(f)[..., :3] for f in figures]
     sheet = contact_sheet(images, [f.parts[-4] for f in figures], cols=len(images), tile=400)
     return save_png(path or views / "opposite_sides.png", sheet)
 
