@@ -7,7 +7,9 @@ A re-run restores what is cached, so the table can be printed again in seconds. 
 one picture of every mesh's methods seen from the side opposite its test view (each evaluate
 report's figure side by side; default <store>/views/benchmark/opposite_sides.png). The last line is
 one JSON object mapping each method (gloss, gloss_no_geometry, gloss_per_patch_attention, telea,
-fsr, nearest) to its mean swd, ssim_unseen and psnr_unseen.
+fsr, nearest, mean_colour, geometry_nn) to its mean swd, ssim_unseen and psnr_unseen. The
+baselines are stages.baselines.registry's: UV-space Telea, FSR and nearest known texel, the mean
+known colour, and geometry_nn (each unseen patch copies the known patch of nearest geometry).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest")
+METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest",
+           "mean_colour", "geometry_nn")
 KEYS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite")
 
 

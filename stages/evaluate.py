@@ -2,8 +2,10 @@
 
 On the same test view (its partial texture is what every method starts from): the completion
 of `complete`, the model ablations when the DAG has them as stage instances
-(`complete_no_geometry`, `complete_per_patch`), and UV-space baselines computed here (OpenCV
-Telea, FSR_FAST, nearest known texel). Metrics (stages/metrics/protocol.py): patch-distribution
+(`complete_no_geometry`, `complete_per_patch`), and the baselines of `stages.baselines.registry`
+computed here: UV-space OpenCV Telea, FSR_FAST and nearest known texel, the mean known colour,
+and geometry_nn (each unseen patch copies the known patch of nearest local geometry; its cameras
+are seeded from the run's seed). Metrics (stages/metrics/protocol.py): patch-distribution
 distance over unseen regions (swd; swd_gt against ground truth), SSIM/PSNR over unseen texels
 and from the side opposite the test view, and the error on the known region; LPIPS, FID, CMMD
 and DreamSim when their ONNX networks are given. Output: metrics.json and an HTML report
@@ -19,14 +21,16 @@ from pydantic import Field
 
 from pipeline import Context, ExternalPath, Input, Params, stage
 
-BASELINES = ("telea", "fsr", "nearest")
+BaselineName = Literal["telea", "fsr", "nearest", "mean_colour", "geometry_nn"]
+BASELINES: tuple[BaselineName, ...] = ("telea", "fsr", "nearest", "mean_colour", "geometry_nn")
 TABLE_METRICS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite",
                  "psnr_opposite", "known_error")
 
 
 class EvaluateParams(Params):
-    baselines: tuple[Literal["telea", "fsr", "nearest"], ...] = Field(
-        BASELINES, description="UV-space baselines computed on the same view")
+    baselines: tuple[BaselineName, ...] = Field(
+        BASELINES, description="baselines computed on the same view (stages.baselines.registry): "
+        "UV-space Telea, FSR, nearest texel; mean known colour; geometry-matched patch copy")
     patches: int = Field(100, ge=4, description="patch cameras per region (paper: ~100)")
     patch_resolution: int = Field(256, ge=32, le=1024, description="patch side (paper: 256)")
     fsr_max_size: int = Field(512, ge=64, le=2048, description="FSR runs at most at this size")
@@ -54,7 +58,8 @@ class EvaluateParams(Params):
 def evaluate(ctx: Context[EvaluateParams]) -> None:
     import numpy as np
 
-    from stages.baselines.uv_inpaint import UV_BASELINES
+    from stages.baselines.registry import BASELINES as METHODS
+    from stages.baselines.surface import SurfaceData
     from stages.geometry.raycast import RayCaster
     from stages.geometry.uvraster import rasterize_uv
     from stages.io.artifacts import read_cameras, read_json, read_split, write_json
@@ -75,7 +80,9 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     alpha = read_image(partial / "alpha.png", srgb=False)[..., 0]
     truth, truth_source = _ground_truth(p.ground_truth, ctx.inputs["ground_truth"] / view,
                                         prepared, size)
-    mapped = rasterize_uv(mesh, size).mask
+    raster = rasterize_uv(mesh, size)
+    mapped = raster.mask
+    caster = RayCaster(mesh)
     # 2. The methods' textures.
     textures = {"gloss": read_image(completion / "albedo.png")[..., :3]}
     for name, method in (("no_geometry", "gloss_no_geometry"),
@@ -83,14 +90,15 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
         if ctx.inputs[name] is not None:
             textures[method] = read_image(ctx.inputs[name] / "albedo.png")[..., :3]
     known = alpha > 0.5
+    surface = SurfaceData(mesh, raster)
+    options = {"fsr": {"max_size": p.fsr_max_size},
+               "geometry_nn": {"rng": np.random.default_rng(ctx.seed), "caster": caster}}
     for name in p.baselines:
-        fill = UV_BASELINES[name]
-        kwargs = {"max_size": p.fsr_max_size} if name == "fsr" else {}
-        textures[name] = fill(texture, known, mapped, **kwargs).astype(np.float32)
+        fill = METHODS[name]
+        textures[name] = fill(texture, known, surface, **options.get(name, {})).astype(np.float32)
     # 3. Cameras and reference renders, then each method's metrics on the same cameras.
-    caster = RayCaster(mesh)
-    cams = protocol.evaluation_cameras(mesh, rasterize_uv(mesh, size), alpha, camera, ctx.rng,
-                                       p.patches, p.patch_resolution)
+    cams = protocol.evaluation_cameras(mesh, raster, alpha, camera, ctx.rng, p.patches,
+                                       p.patch_resolution)
     ref = protocol.reference_renders(mesh, caster, cams, texture, alpha, truth)
     metrics, renders = {}, {}
     progress = ctx.progress(len(textures), "methods")

@@ -1,12 +1,50 @@
-"""UV-space completion baselines: known texels come back bit for bit, every mapped texel is filled
-from known texels only, and smooth textures are completed plausibly."""
+"""Completion baselines (stages.baselines): every method keeps the contract (known texels come
+back bit for bit, every texel is filled from known texels only, bad inputs say what to do), the
+UV-space inpaintings continue a smooth texture, mean_colour is the exact mean, and geometry_nn
+recovers a texture that follows the geometry far better than the mean or the nearest texel."""
 
 from __future__ import annotations
+
+import typing
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 
-from stages.baselines.uv_inpaint import UV_BASELINES, fsr_fill, nearest_fill
+from stages import evaluate
+from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
+from stages.baselines.mean_colour import mean_colour_fill
+from stages.baselines.registry import BASELINES
+from stages.baselines.surface import SurfaceData, surface_data
+from stages.baselines.uv_inpaint import fsr_fill, nearest_fill, nearest_known
+from stages.geometry.cameras import Camera
+from stages.geometry.mesh import Mesh
+from stages.geometry.patches import render_patches
+from stages.geometry.raycast import RayCaster
+from stages.geometry.shapes import bumpy_sphere
+from stages.geometry.uvraster import UVRaster, interpolate
+
+UV_SPACE = ("telea", "fsr", "nearest")
+
+
+def _options(name: str, seed: int = 0) -> dict:
+    """Options a contract test passes: geometry_nn needs a generator (fewer cameras, for speed)."""
+    if name == "geometry_nn":
+        return {"rng": np.random.default_rng(seed), "sources": 64, "density": 2.0}
+    return {}
+
+
+# -- scenes ----------------------------------------------------------------------------------
+
+
+def _disc_surface(mapped: np.ndarray) -> SurfaceData:
+    """A surface whose raster maps exactly `mapped` (UV-space methods read only the mask)."""
+    mesh = Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]), np.array([[0, 1, 2]]),
+                np.array([[0, 0], [1, 0], [0, 1.0]]))
+    t = mapped.shape[0]
+    raster = UVRaster(np.where(mapped, 0, -1).astype(np.int32), np.zeros((t, t, 3), np.float32),
+                      mapped, mesh.faces)
+    return SurfaceData(mesh, raster)
 
 
 def _partial_texture(size: int = 96, dtype=np.float32):
@@ -19,18 +57,120 @@ def _partial_texture(size: int = 96, dtype=np.float32):
     known = mapped & (xx < 0.55)
     partial = truth.copy()
     partial[~known] = np.nan
-    return truth, partial, known, mapped
+    return truth, partial, known, _disc_surface(mapped)
 
 
-@pytest.mark.parametrize("name", sorted(UV_BASELINES))
+class GeometryScene(NamedTuple):
+    surface: SurfaceData
+    truth: np.ndarray  # (T, T, 3) float32 colour by convexity
+    partial: np.ndarray  # (T, T, 3) float32, NaN where unknown
+    known: np.ndarray  # (T, T) bool, the mapped texels of the side x > -0.05
+    unseen: np.ndarray  # (T, T) bool, mapped and not known
+
+
+def _convexity(mesh: Mesh) -> np.ndarray:
+    """(V,) float64 umbrella-operator convexity -(mean of neighbours - vertex) . normal, welded
+    across UV seams (positive on bump tops, negative in the folds around them)."""
+    _, weld = np.unique(mesh.vertices, axis=0, return_inverse=True)
+    weld = weld.reshape(-1)
+    n = int(weld.max()) + 1
+    faces = weld[mesh.faces]
+    position = np.zeros((n, 3))
+    position[weld] = mesh.vertices
+    normal = np.zeros((n, 3))
+    normal[weld] = mesh.vertex_normals
+    total, count = np.zeros((n, 3)), np.zeros(n)
+    for a, b in ((0, 1), (1, 2), (2, 0), (1, 0), (2, 1), (0, 2)):
+        np.add.at(total, faces[:, a], position[faces[:, b]])
+        np.add.at(count, faces[:, a], 1.0)
+    return -((total / count[:, None] - position) * normal).sum(axis=1)[weld]
+
+
+@pytest.fixture(scope="module")
+def bumps() -> GeometryScene:
+    """A bumpy ball (30 bumps, 1728 faces) coloured by convexity, red on the bumps and blue on
+    the rest, at 96^2; the side x > -0.05 known (54% of the mapped texels)."""
+    shape = bumpy_sphere(np.random.default_rng(3), 12, bumps=30, height=0.15)
+    lo, hi = shape.vertices.min(axis=0), shape.vertices.max(axis=0)
+    mesh = Mesh((shape.vertices - (lo + hi) / 2) / (hi - lo).max(), shape.faces, shape.uv)
+    surface = surface_data(mesh, 96)
+    k = _convexity(mesh)
+    k = (k - np.median(k)) / k.std()
+    red = 1.0 / (1.0 + np.exp(-3.0 * (k - 0.5)))
+    colour = np.array([0.1, 0.2, 0.7]) + red[:, None] * np.array([0.7, -0.05, -0.6])
+    truth = interpolate(surface.raster, colour)
+    x = interpolate(surface.raster, mesh.vertices)[..., 0]
+    known = surface.mapped & (x > -0.05)
+    partial = np.where(known[..., None], truth, np.nan).astype(np.float32)
+    return GeometryScene(surface, truth, partial, known, surface.mapped & ~known)
+
+
+def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
+    return float(10 * np.log10(1.0 / np.mean((a[where] - b[where]) ** 2)))
+
+
+# -- the registry ----------------------------------------------------------------------------
+
+
+def test_registry_lists_all_five_and_evaluate_computes_them_by_default():
+    names = tuple(BASELINES)
+    assert names == ("telea", "fsr", "nearest", "mean_colour", "geometry_nn")
+    assert names == evaluate.BASELINES
+    assert typing.get_args(evaluate.BaselineName) == names
+    assert evaluate.EvaluateParams().baselines == names
+
+
+# -- the contract, every method --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_known_texels_unchanged_and_mapped_texels_filled(name, dtype):
-    truth, partial, known, mapped = _partial_texture(dtype=dtype)
-    completed = UV_BASELINES[name](partial, known, mapped)
+def test_known_texels_unchanged_and_every_texel_filled(name, dtype, bumps):
+    partial = bumps.partial.astype(dtype)
+    completed = BASELINES[name](partial, bumps.known, bumps.surface, **_options(name))
     assert completed.shape == partial.shape and completed.dtype == dtype
-    assert np.array_equal(completed[known], partial[known])  # bit-identical, NaN-free
-    unseen = mapped & ~known
-    assert np.isfinite(completed).all()
+    assert np.array_equal(completed[bumps.known], partial[bumps.known])  # bit-identical
+    assert np.isfinite(completed).all()  # unmapped padding included
+    assert completed[bumps.unseen].min() >= 0.0 and completed[bumps.unseen].max() <= 1.0
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
+def test_values_at_unknown_texels_never_leak_in(name, bumps):
+    garbage = np.where(bumps.known[..., None], bumps.partial, 1e3).astype(np.float32)
+    np.testing.assert_array_equal(
+        BASELINES[name](garbage, bumps.known, bumps.surface, **_options(name)),
+        BASELINES[name](bumps.partial, bumps.known, bumps.surface, **_options(name)),
+    )
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
+def test_bad_inputs_raise_with_guidance(name, bumps):
+    fill, options = BASELINES[name], _options(name)
+    partial, known, surface = bumps.partial, bumps.known, bumps.surface
+    with pytest.raises(ValueError, match="known has no texel"):
+        fill(partial, np.zeros_like(known), surface, **options)
+    with pytest.raises(ValueError, match=r"known must be \(T, T\) = \(96, 96\) bool"):
+        fill(partial, known.astype(np.uint8), surface, **options)
+    with pytest.raises(ValueError, match="decode 8-bit textures to float first"):
+        fill((np.nan_to_num(partial) * 255).astype(np.uint8), known, surface, **options)
+    with pytest.raises(ValueError, match=r"texture must be \(T, T, 3\) RGB, got \(96, 96\)"):
+        fill(partial[..., 0], known, surface, **options)
+    with pytest.raises(ValueError, match=r"surface.raster is \(48, 48\).*surface_data\(mesh, 96\)"):
+        fill(partial, known, surface_data(surface.mesh, 48), **options)
+    with pytest.raises(ValueError, match="surface must be SurfaceData"):
+        fill(partial, known, surface.mapped, **options)
+
+
+# -- UV-space inpainting ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", UV_SPACE)
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_uv_inpainting_continues_a_smooth_texture(name, dtype):
+    truth, partial, known, surface = _partial_texture(dtype=dtype)
+    completed = BASELINES[name](partial, known, surface)
+    assert completed.dtype == dtype and np.array_equal(completed[known], partial[known])
+    unseen = surface.mapped & ~known
     assert completed[unseen].min() >= 0.0 and completed[unseen].max() <= 1.0
     # The fill continues a smooth texture: far better than the mid-grey guess.
     error = np.abs(completed[unseen] - truth[unseen]).mean()
@@ -38,38 +178,101 @@ def test_known_texels_unchanged_and_mapped_texels_filled(name, dtype):
     assert error < 0.7 * np.abs(0.5 - truth[unseen]).mean()
 
 
-@pytest.mark.parametrize("name", sorted(UV_BASELINES))
-def test_values_at_unknown_texels_never_leak_in(name):
-    _, partial, known, mapped = _partial_texture(size=48)
-    garbage = np.where(known[:, :, None], partial, 1e3).astype(np.float32)
-    np.testing.assert_array_equal(
-        UV_BASELINES[name](garbage, known, mapped), UV_BASELINES[name](partial, known, mapped)
-    )
-
-
 def test_nearest_fill_copies_the_closest_known_texel():
     texture = np.zeros((5, 5, 3), np.float32)
     known = np.zeros((5, 5), bool)
     known[0, 0], known[4, 4] = True, True
     texture[0, 0], texture[4, 4] = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
-    completed = nearest_fill(texture, known, np.ones((5, 5), bool))
+    completed = nearest_fill(texture, known, _disc_surface(np.ones((5, 5), bool)))
     assert completed[1, 1].tolist() == [1.0, 0.0, 0.0]
     assert completed[3, 4].tolist() == [0.0, 0.0, 1.0]
 
 
+def test_nearest_known_works_on_any_channels_and_needs_a_known_texel():
+    values = np.arange(4 * 4 * 2, dtype=np.float32).reshape(4, 4, 2)
+    known = np.zeros((4, 4), bool)
+    known[3, 3] = True
+    assert (nearest_known(values, known) == values[3, 3]).all()
+    with pytest.raises(ValueError, match=r"known must be a \(T, T\) = \(4, 4\) mask"):
+        nearest_known(values, np.zeros((4, 4), bool))
+
+
 def test_fsr_above_max_size_runs_downsampled_and_keeps_known_texels():
-    truth, partial, known, mapped = _partial_texture(size=128)
-    completed = fsr_fill(partial, known, mapped, max_size=64)
+    truth, partial, known, surface = _partial_texture(size=128)
+    completed = fsr_fill(partial, known, surface, max_size=64)
     assert np.array_equal(completed[known], partial[known])
-    unseen = mapped & ~known
+    unseen = surface.mapped & ~known
     assert np.abs(completed[unseen] - truth[unseen]).mean() < 0.15
 
 
-def test_bad_inputs_raise_with_guidance():
-    _, partial, known, mapped = _partial_texture(size=16)
-    with pytest.raises(ValueError, match="known has no texel"):
-        nearest_fill(partial, np.zeros_like(known), mapped)
-    with pytest.raises(ValueError, match=r"mapped must be \(T, T\) = \(16, 16\) bool"):
-        nearest_fill(partial, known, mapped.astype(np.uint8))
-    with pytest.raises(ValueError, match="decode 8-bit textures to float first"):
-        nearest_fill((np.nan_to_num(partial) * 255).astype(np.uint8), known, mapped)
+# -- mean colour -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_mean_colour_is_the_exact_mean_of_the_mapped_known_texels(dtype):
+    rng = np.random.default_rng(1)
+    texture = rng.random((16, 16, 3)).astype(dtype)
+    mapped = np.zeros((16, 16), bool)
+    mapped[2:14, 2:14] = True
+    known = mapped & (rng.random((16, 16)) < 0.3)
+    known[0, 0] = True  # known padding outside the mapped texels does not count
+    texture[0, 0] = 1e3
+    completed = mean_colour_fill(texture, known, _disc_surface(mapped))
+    mean = texture[known & mapped].mean(axis=0, dtype=np.float64).astype(dtype)
+    assert completed.dtype == dtype
+    assert np.array_equal(completed[known], texture[known])
+    assert (completed[~known] == mean).all()  # mapped and unmapped unknown texels alike
+
+
+# -- geometry_nn -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def geometry_nn(bumps) -> np.ndarray:
+    return geometry_nn_fill(bumps.partial, bumps.known, bumps.surface,
+                            rng=np.random.default_rng(0))
+
+
+def test_geometry_nn_recovers_a_geometric_texture_far_better_than_mean_and_nearest(
+        bumps, geometry_nn):
+    # Measured at 96^2: geometry_nn 22.0-22.7 dB over 5 seeds, mean colour 15.9, nearest 13.7.
+    psnr = {name: _psnr(fill(bumps.partial, bumps.known, bumps.surface), bumps.truth,
+                        bumps.unseen) for name, fill in (("mean", mean_colour_fill),
+                                                         ("nearest", nearest_fill))}
+    ours = _psnr(geometry_nn, bumps.truth, bumps.unseen)
+    assert ours > psnr["mean"] + 4.0 and ours > psnr["nearest"] + 6.0, (ours, psnr)
+    # the bumps themselves come back: unseen texels that are red in the truth are mostly red
+    red = bumps.unseen & (bumps.truth[..., 0] > 0.6)
+    assert (geometry_nn[red][:, 0] > geometry_nn[red][:, 2]).mean() > 0.75
+    assert np.array_equal(geometry_nn[bumps.known], bumps.partial[bumps.known])
+
+
+def test_geometry_nn_is_deterministic_for_a_fixed_rng(bumps, geometry_nn):
+    again = geometry_nn_fill(bumps.partial, bumps.known, bumps.surface,
+                             rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(again, geometry_nn)
+
+
+def test_a_turned_source_is_what_a_camera_turned_the_same_way_sees(bumps):
+    """A quarter turn of a patch (image and camera-frame normals) equals the render of the same
+    camera with its up vector turned to its old right: the rotations geometry_nn matches under
+    are rotations of the camera, not mirror images."""
+    mesh = bumps.surface.mesh
+    caster = RayCaster(mesh)
+    a = Camera((0.1, 0.2, 0.9), (0.05, 0.1, 0.4), (0.3, 1.0, 0.1), 0.6, 32, 32)
+    b = Camera(a.position, a.look_at, tuple(a.rotation[0]), 0.6, 32, 32)
+    turned = _rotations(render_patches(mesh, caster, [a], bumps.truth))
+    seen = render_patches(mesh, caster, [b], bumps.truth)
+    np.testing.assert_allclose(turned.normals[1], seen.normals[0], atol=1e-6)
+    np.testing.assert_array_equal(turned.coverage[1], seen.coverage[0])
+    np.testing.assert_allclose(turned.albedo[1], seen.albedo[0], atol=1e-6)
+    np.testing.assert_array_equal(turned.albedo[0], render_patches(mesh, caster, [a],
+                                                                   bumps.truth).albedo[0])
+
+
+def test_geometry_nn_rejects_bad_options(bumps):
+    with pytest.raises(ValueError, match="need sources >= 1"):
+        geometry_nn_fill(bumps.partial, bumps.known, bumps.surface,
+                         rng=np.random.default_rng(0), sources=0)
+    with pytest.raises(TypeError, match="rng"):
+        geometry_nn_fill(bumps.partial, bumps.known, bumps.surface)
