@@ -41,7 +41,7 @@ from stages.geometry.sampling import (
 from stages.geometry.texture import render_material
 from stages.io.mesh_files import load_mesh_file
 from stages.model.config import ModelConfig
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
 from stages.model.training import build_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -84,7 +84,7 @@ def main() -> None:
     pool = reference_pool(brush)
     torch.manual_seed(0)
     model = build_model(ModelConfig()).to(args.device).eval()
-    schedule = scaled_linear_schedule()
+    objective = make_objective("posterior_flow")
     print(
         f"fish: {len(mesh.faces)} faces, {t}^2 texture, {texels.mapped.sum()} mapped texels, "
         f"{100 * view.alpha[texels.mapped].mean():.1f}% known; brush {brush.count} patches"
@@ -107,7 +107,7 @@ def main() -> None:
         view.texture,
         pool,
         model,
-        schedule,
+        objective,
         torch.Generator().manual_seed(0),
         settings,
         args.device,
@@ -136,7 +136,7 @@ def main() -> None:
         result.alpha,
         pool,
         model,
-        schedule,
+        objective,
         torch.Generator().manual_seed(1),
         fill_settings,
         args.device,

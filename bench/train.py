@@ -36,8 +36,8 @@ from stages.model.attention import BatchMultiAttention
 from stages.model.batch import PatchBatch, make_conditions
 from stages.model.config import ModelConfig
 from stages.model.ema import EMA
-from stages.model.sampler import ddim_sample
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
+from stages.model.sampler import sample
 from stages.model.training import (
     TrainSettings,
     build_model,
@@ -101,7 +101,7 @@ def seconds_per_step(
     model = build_model(config).to(device)
     settings = TrainSettings()
     optimizer, ema = make_optimizer(model, settings), EMA(model, settings.ema_decay)
-    schedule = scaled_linear_schedule()
+    objective = make_objective("posterior_flow")
     source = synthetic_source(batch_size, size, device)
     times = []
     for step in range(warmup + steps):
@@ -109,7 +109,7 @@ def seconds_per_step(
         batch = source(g)
         _sync(device)
         start = time.perf_counter()
-        training_step(model, optimizer, ema, batch, schedule, g, settings)
+        training_step(model, optimizer, ema, batch, objective, g, settings)
         _sync(device)
         times.append(time.perf_counter() - start)
     if device == "cuda":
@@ -155,8 +155,8 @@ def ddim_seconds(config: ModelConfig, batch_size: int, size: int, steps: int, de
     conditions = make_conditions(full, keep)
     _sync(device)
     start = time.perf_counter()
-    ddim_sample(
-        model, conditions, scaled_linear_schedule(), torch.Generator().manual_seed(0),
+    sample(
+        model, conditions, make_objective("diffusion"), torch.Generator().manual_seed(0),
         steps=steps, targets=targets,
     )  # fmt: skip
     _sync(device)
@@ -177,19 +177,19 @@ def val_loss_after(
     torch.manual_seed(seed)
     model = build_model(config).to(device)
     optimizer, ema = make_optimizer(model, settings), EMA(model, settings.ema_decay)
-    schedule = scaled_linear_schedule()
-    initial = validate(model, eval_batches, schedule, settings)["v_loss"]
+    objective = make_objective("posterior_flow")
+    initial = validate(model, eval_batches, objective, settings)["target_loss"]
     start = time.perf_counter()
     for step in range(steps):
         g = step_generator(seed, step)
-        logs = training_step(model, optimizer, ema, source(g), schedule, g, settings)
+        logs = training_step(model, optimizer, ema, source(g), objective, g, settings)
         if (step + 1) % 100 == 0:
             rate = (step + 1) / (time.perf_counter() - start)
             print(f"  step {step + 1}/{steps}: loss {logs['loss']:.4f}, {rate:.2f} steps/s")
     seconds = time.perf_counter() - start
-    raw = validate(model, eval_batches, schedule, settings)["v_loss"]
+    raw = validate(model, eval_batches, objective, settings)["target_loss"]
     with ema.applied(model):
-        averaged = validate(model, eval_batches, schedule, settings)["v_loss"]
+        averaged = validate(model, eval_batches, objective, settings)["target_loss"]
     return {"initial": initial, "raw": raw, "ema": averaged, "train_s": seconds}
 
 

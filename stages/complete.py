@@ -30,12 +30,16 @@ class CompleteParams(Params):
     brush_patches: int = Field(64, ge=1, description="reference patches sampled from the view")
     batch_targets: int = Field(8, ge=1, description="target patches per batch (paper: 8)")
     batch_references: int = Field(8, ge=1, description="reference patches per batch (paper: 8)")
-    steps: int = Field(20, ge=1, description="DDIM steps (paper: 20)")
-    eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM stochasticity (0: deterministic)")
+    steps: int | None = Field(None, ge=1, description="sampler steps (default: the model's "
+                              "objective's; paper: 20)")
+    eta: float = Field(0.0, ge=0.0, le=1.0, description="sampler stochasticity (0: "
+                       "deterministic)")
     anchor_known: bool = Field(True, description="hold predictions to the known pixels each "
                                "step (RePaint-style)")
-    sync_steps: int = Field(8, ge=0, description="first steps fused in UV space (paper: 8)")
-    renoise_steps: int = Field(18, ge=1, description="steps after re-noising (paper: 18)")
+    sync_steps: int | None = Field(None, ge=0, description="first steps fused in UV space "
+                                   "(default: the objective's; paper: 8)")
+    renoise_steps: int | None = Field(None, ge=1, description="steps after re-noising "
+                                      "(default: the objective's; paper: 18)")
     min_overlap: float = Field(
         0.2, ge=0.0, le=1.0, description="least overlap of a camera with completed texture"
     )
@@ -85,11 +89,11 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
-    from stages.apps.sync import DiffusionSettings
+    from stages.apps.sync import sampling_settings
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.mesh_artifact import load_prepared
-    from stages.model.folder import load_denoiser, load_schedule
+    from stages.model.folder import load_denoiser, load_objective
 
     p = ctx.params
     # 1. The mesh, the test view and its partial texture at the output resolution.
@@ -104,13 +108,13 @@ def complete(ctx: Context[CompleteParams]) -> None:
     # 2. The model (kept loaded across meshes) and the settings.
     folder = ctx.inputs["model"]
     model = ctx.warm(f"denoiser:{folder}:{p.device}", lambda: load_denoiser(folder, p.device))
-    schedule = load_schedule(folder)
+    objective = load_objective(folder)
     patch = p.patch_size or model.config.patch_size
     settings = CompletionSettings(
         cameras=CameraSettings(
             resolution=patch, distance=p.camera_distance, density=p.camera_density
         ),
-        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps, p.eta,
+        diffusion=sampling_settings(objective, p.steps, p.sync_steps, p.renoise_steps, p.eta,
                                     p.anchor_known),
         batch_targets=p.batch_targets,
         batch_references=p.batch_references,
@@ -148,7 +152,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
         texture,
         pool,
         model,
-        schedule,
+        objective,
         torch.Generator().manual_seed(ctx.seed),
         settings,
         p.device,

@@ -37,12 +37,16 @@ class FillParams(Params):
     blend_margin: int = Field(4, ge=0, description="texels around the selection blended")
     batch_targets: int = Field(8, ge=1, description="target patches per batch")
     batch_references: int = Field(8, ge=1, description="reference patches per batch")
-    steps: int = Field(20, ge=1, description="DDIM steps (paper: 20)")
-    eta: float = Field(0.0, ge=0.0, le=1.0, description="DDIM stochasticity (0: deterministic)")
+    steps: int | None = Field(None, ge=1, description="sampler steps (default: the model's "
+                              "objective's; paper: 20)")
+    eta: float = Field(0.0, ge=0.0, le=1.0, description="sampler stochasticity (0: "
+                       "deterministic)")
     anchor_known: bool = Field(False, description="hold predictions to the kept context each "
                                "step (off: the margin blends the model's own output)")
-    sync_steps: int = Field(8, ge=0, description="first steps fused in UV space (paper: 8)")
-    renoise_steps: int = Field(18, ge=1, description="steps after re-noising (paper: 18)")
+    sync_steps: int | None = Field(None, ge=0, description="first steps fused in UV space "
+                                   "(default: the objective's; paper: 8)")
+    renoise_steps: int | None = Field(None, ge=1, description="steps after re-noising "
+                                      "(default: the objective's; paper: 18)")
     camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
     camera_distance: float = Field(0.25, gt=0.0, description="local camera distance (paper)")
     dilation: int = Field(2, ge=0, description="texel rings of dilation inside the selection")
@@ -94,12 +98,12 @@ def fill(ctx: Context[FillParams]) -> None:
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import fill_preview
     from stages.apps.references import make_descriptor
-    from stages.apps.sync import DiffusionSettings
+    from stages.apps.sync import sampling_settings
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.images import read_image
     from stages.io.mesh_artifact import load_prepared
-    from stages.model.folder import load_denoiser, load_schedule
+    from stages.model.folder import load_denoiser, load_objective
 
     p = ctx.params
     # 1. Mesh, brush and the current texture (empty when there is none).
@@ -130,11 +134,12 @@ def fill(ctx: Context[FillParams]) -> None:
     # 3. Model, settings, plan and run.
     folder = ctx.inputs["model"]
     model = ctx.warm(f"denoiser:{folder}:{p.device}", lambda: load_denoiser(folder, p.device))
+    objective = load_objective(folder)
     settings = FillSettings(
         cameras=CameraSettings(
             resolution=brush.resolution, distance=p.camera_distance, density=p.camera_density
         ),
-        diffusion=DiffusionSettings(p.steps, p.sync_steps, p.renoise_steps, p.eta,
+        diffusion=sampling_settings(objective, p.steps, p.sync_steps, p.renoise_steps, p.eta,
                                     p.anchor_known),
         batch_targets=p.batch_targets,
         batch_references=p.batch_references,
@@ -151,7 +156,7 @@ def fill(ctx: Context[FillParams]) -> None:
         alpha,
         reference_pool(brush, p.channel, make_descriptor(p.vgg_weights, p.device)),
         model,
-        load_schedule(folder),
+        objective,
         torch.Generator().manual_seed(ctx.seed),
         settings,
         p.device,

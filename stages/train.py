@@ -1,8 +1,11 @@
 """Train the patch-inpainting model G_M on one mesh's patch shards (paper 3.3-3.4, appendix C).
 
-A nanoGPT-style loop: each step draws one view's batch, per-patch timesteps, training masks and
-noise from a generator that is a function of (seed, step) only; the v-loss covers known pixels
-(masks min-pooled to the diffusion resolution) plus an image-space loss near t = 0. Checkpoints
+A nanoGPT-style loop: each step draws one view's batch, a colour transform shared by the batch,
+per-patch times, training masks and noise from a generator that is a function of (seed, step)
+only; the loss to the objective's target covers known pixels (masks min-pooled to the diffusion
+resolution), plus an image-space loss near t = 0. The objective (stages/model/objective.py) is
+`posterior_flow` by default (a posterior-mean prediction, then a short flow that adds detail),
+or `flow` (rectified flow) or `diffusion` (the paper's v-prediction). Checkpoints
 go to the run's scratch folder, so a killed `gloss run` resumes where it stopped and ends with
 the same weights as an uninterrupted run. Validation runs on the eval split with raw and EMA
 weights. Outputs: the EMA model, and a report (loss curves, a sample grid, metrics).
@@ -26,12 +29,24 @@ class TrainParams(Params):
     ema_decay: float = Field(0.999, ge=0, lt=1, description="EMA decay after its warm-up")
     grad_clip: float = Field(1.0, gt=0, description="max global gradient norm")
     image_loss_weight: float = Field(1.0, ge=0, description="weight of the image-space loss")
-    image_loss_max_t: int = Field(10, ge=1, description="image loss on patches with t below")
+    image_loss_max_t: int = Field(10, ge=1, description="image loss on patches whose time "
+                                  "(x 1000) is below")
     lpips_weights: ExternalPath | None = Field(None, description="LPIPS safetensors (else a "
                                                "structural loss that needs no weights)")
     mask_full: float = Field(0.25, ge=0, description="share of fully hidden training masks")
     mask_irregular: float = Field(0.6, ge=0, description="share of irregular stroke/box masks")
     mask_none: float = Field(0.15, ge=0, description="share of patches with nothing hidden")
+    colour_augment: float = Field(0.8, ge=0, le=1, description="share of batches whose colours "
+                                  "(every patch and the reference) get one random transform")
+    # objective (stages/model/objective.py)
+    objective: Literal["posterior_flow", "flow", "diffusion"] = Field(
+        "posterior_flow", description="training objective and its sampler")
+    mean_share: float = Field(0.5, gt=0, le=1, description="posterior_flow: share of patches "
+                              "trained at the posterior-mean stage")
+    detail_time: float = Field(0.4, gt=0, lt=1, description="posterior_flow: time the mean is "
+                               "re-noised to before the detail flow")
+    time_shift: float = Field(1.0, gt=0, description="flow: training and sampling times "
+                              "shifted towards noise by this factor")
     # model (ablations: attention per_patch, geometry false)
     backbone: Literal["unet", "sd"] = Field("unet", description="small pixel UNet, or SD 2.1 "
                                             "unCLIP (extra sd, local weights)")
@@ -41,6 +56,9 @@ class TrainParams(Params):
     attention: Literal["batch", "per_patch"] = Field("batch", description="batch "
                                                      "multi-attention, or per patch (ablation)")
     attention_group: int = Field(0, ge=0, description="patches per attention group; 0: all")
+    retrieval_heads: int | None = Field(None, ge=0, description="unet: heads of the geometry "
+                                        "retrieval layer (colours of kept pixels read out by "
+                                        "geometry); 0: none; default 4 (unet), 0 (sd)")
     geometry: bool = Field(True, description="condition on normals and positions")
     # run
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
@@ -50,7 +68,7 @@ class TrainParams(Params):
     checkpoint_every: int = Field(100, ge=1, description="steps between checkpoints")
     eval_every: int = Field(100, ge=1, description="steps between validations")
     eval_batches: int = Field(4, ge=1, description="eval batches per validation")
-    preview_steps: int = Field(20, ge=1, description="DDIM steps of the sample grid")
+    preview_steps: int = Field(5, ge=1, description="sampler steps of the sample grid")
 
 
 @stage(
@@ -68,11 +86,12 @@ def train(ctx: Context[TrainParams]) -> None:
     from stages.dataset.shards import PatchShards
     from stages.model import checkpoint as ckpt
     from stages.model import training as tr
+    from stages.model.augment import ColourAugment
     from stages.model.config import ModelConfig
     from stages.model.ema import EMA
     from stages.model.folder import save_denoiser
     from stages.model.masks import MaskMixture
-    from stages.model.schedule import scaled_linear_schedule
+    from stages.model.objective import make_objective
 
     p = ctx.params
     device = torch.device("cuda" if p.device == "cuda" or (
@@ -82,13 +101,18 @@ def train(ctx: Context[TrainParams]) -> None:
     config = ModelConfig(backbone=p.backbone, sd_path=str(p.sd_path) if p.sd_path else None,
                          patch_size=shards.patch_size, channels=p.channels,
                          attention_resolutions=p.attention_resolutions, attention=p.attention,
-                         attention_group=p.attention_group, geometry=p.geometry)
+                         attention_group=p.attention_group, geometry=p.geometry,
+                         retrieval_heads=p.retrieval_heads)
     settings = tr.TrainSettings(lr=p.lr, weight_decay=p.weight_decay, ema_decay=p.ema_decay,
                              grad_clip=p.grad_clip, image_loss_weight=p.image_loss_weight,
                              image_loss_max_t=p.image_loss_max_t, precision=p.precision,
                              masks=MaskMixture(full=p.mask_full, irregular=p.mask_irregular,
-                                               none=p.mask_none))
-    schedule = scaled_linear_schedule()
+                                               none=p.mask_none),
+                             colour=ColourAugment(probability=p.colour_augment))
+    objective = make_objective(p.objective, **{
+        "diffusion": {}, "flow": {"shift": p.time_shift},
+        "posterior_flow": {"mean_share": p.mean_share, "detail_time": p.detail_time},
+    }[p.objective])
     image_loss = tr.make_image_loss(p.lpips_weights, device)
 
     # 1. Model, optimizer, EMA; initial weights from the run seed without touching global RNG.
@@ -114,13 +138,14 @@ def train(ctx: Context[TrainParams]) -> None:
     for step in range(start, p.steps):
         generator = tr.step_generator(ctx.seed, step)
         batch = shards.batch("train", ctx.seed, step, p.batch_size).to(device)
-        logs = tr.training_step(model, optimizer, ema, batch, schedule, generator, settings,
+        logs = tr.training_step(model, optimizer, ema, batch, objective, generator, settings,
                              image_loss)
-        history["train"].append([step + 1, logs["loss"], logs["v_loss"], logs["image_loss"]])
+        history["train"].append([step + 1, logs["loss"], logs["target_loss"],
+                                 logs["image_loss"]])
         if (step + 1) % p.eval_every == 0 or step + 1 == p.steps:
-            raw = tr.validate(model, eval_set, schedule, settings, image_loss)
+            raw = tr.validate(model, eval_set, objective, settings, image_loss)
             with ema.applied(model):
-                averaged = tr.validate(model, eval_set, schedule, settings, image_loss)
+                averaged = tr.validate(model, eval_set, objective, settings, image_loss)
             history["val"].append([step + 1, raw["loss"], averaged["loss"]])
             ctx.log.info("step %d: val loss raw %.4f ema %.4f", step + 1, raw["loss"],
                          averaged["loss"])
@@ -137,12 +162,12 @@ def train(ctx: Context[TrainParams]) -> None:
     final = history["val"][-1]
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
             "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split}
-    save_denoiser(ctx.outputs["model"], model, training=info)
-    _report(ctx.outputs["report"], model, shards, eval_split, schedule, settings, history,
+    save_denoiser(ctx.outputs["model"], model, objective, training=info)
+    _report(ctx.outputs["report"], model, shards, eval_split, objective, settings, history,
             info, ctx.seed, p, device)
 
 
-def _report(folder, model, shards, eval_split, schedule, settings, history, info, seed, p,
+def _report(folder, model, shards, eval_split, objective, settings, history, info, seed, p,
             device):
     """Loss curves, a sample grid (input, mask, prediction, truth) and metrics.json."""
     import numpy as np
@@ -158,7 +183,7 @@ def _report(folder, model, shards, eval_split, schedule, settings, history, info
         "val loss (EMA)": (val[:, 0], val[:, 2])}, title="training", xlabel="step",
         ylabel="loss")
     batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8)).to(device)
-    rows = preview(model, batch, schedule, step_generator(seed, -1), settings,
+    rows = preview(model, batch, objective, step_generator(seed, -1), settings,
                    steps=p.preview_steps)
     tiles, labels = [], []
     for name in ("given", "keep", "prediction", "truth"):

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
     import torch
 
     from stages.model.denoiser import Denoiser
-    from stages.model.schedule import NoiseSchedule
+    from stages.model.objective import Objective
 
 Progress = Callable[[int, int], None]
 """(batches done, batches in all), called after each batch."""
@@ -203,7 +203,7 @@ def complete_texture(
     texture: np.ndarray,
     pool: ReferencePool,
     model: Denoiser,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     settings: CompletionSettings,
     device: str = "cpu",
@@ -230,7 +230,7 @@ def complete_texture(
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,
-            schedule,
+            objective,
             mesh,
             caster,
             [plan.cameras.cameras[c] for c in batch],
@@ -293,7 +293,7 @@ def seal_texture(
                dilation also pads unmapped texels next to the region, hole fill only mapped ones
     dilation : texel rings
     """
-    from stages.baselines.uv_inpaint import nearest_fill
+    from stages.baselines.uv_inpaint import nearest_known
 
     tex = np.asarray(texture, dtype=np.float32)
     filled = np.asarray(filled, dtype=bool)
@@ -310,7 +310,7 @@ def seal_texture(
     # 2. Holes: mapped texels of the region still empty.
     holes = region & mapped & ~filled
     if holes.any() and filled.any():
-        nearest = nearest_fill(out, filled, mapped)
+        nearest = nearest_known(out, filled)
         out = np.where(holes[..., None], nearest, out)
         source[holes] = HOLE_FILL
         filled = filled | holes

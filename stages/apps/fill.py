@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     import torch
 
     from stages.model.denoiser import Denoiser
-    from stages.model.schedule import NoiseSchedule
+    from stages.model.objective import Objective
 
 
 @dataclass(frozen=True)
@@ -200,7 +200,7 @@ def fill_texture(
     alpha: np.ndarray,
     pool: ReferencePool,
     model: Denoiser,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     settings: FillSettings,
     device: str = "cpu",
@@ -233,7 +233,7 @@ def fill_texture(
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,
-            schedule,
+            objective,
             mesh,
             caster,
             [plan.cameras.cameras[c] for c in batch],

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     import torch
 
     from stages.model.denoiser import Denoiser
-    from stages.model.schedule import NoiseSchedule
+    from stages.model.objective import Objective
 
 CHANNELS = ("albedo", "material")
 
@@ -105,7 +105,7 @@ def reference_pool(
 
 def inpaint_batch(
     model: Denoiser,
-    schedule: NoiseSchedule,
+    objective: Objective,
     mesh: Mesh,
     caster: RayCaster,
     cameras: Sequence[Camera],
@@ -165,7 +165,7 @@ def inpaint_batch(
     seconds = {"render": time.perf_counter() - start}
     start = time.perf_counter()
     albedo = synchronised_sample(
-        model, conditions, schedule, generator, is_target, settings, fusion
+        model, conditions, objective, generator, is_target, settings, fusion
     )
     images = albedo.permute(0, 2, 3, 1).cpu().numpy().astype(np.float32)
     seconds["diffusion"] = time.perf_counter() - start - fusion.seconds

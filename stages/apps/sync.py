@@ -4,13 +4,14 @@ Targets of one batch are denoised separately but describe one texture. For the f
 `sync_steps` DDIM steps every target's predicted x0 is back-projected into UV space, fused across
 the targets by back-projection weight (texels already known keep their texture), and rendered
 back into each target; the sampler then continues from the fused prediction
-(`ddim_sample`'s x0_hook). The fused texture after the last synchronised step is globally
-consistent but over-smoothed: it is rendered into every target, noised to the timestep of step
-`steps - renoise_steps` (paper: 18 of 20) and denoised from there per camera (`ddim_sample`'s
-z_t and start_step).
+(`sampler.sample`'s x0_hook). The fused texture after the last synchronised step is globally
+consistent but over-smoothed: it is rendered into every target, noised to the time of step
+`steps - renoise_steps` (paper: 18 of 20) and denoised from there per camera (`sample`'s z_t and
+start_step). When every step is synchronised (`sync_steps = steps`, e.g. the posterior-mean
+prediction alone) the fused prediction is the result.
 
 The paper's symbols: x0 is the predicted clean albedo, the fused texture is the "guidance
-texture", tau_i the DDIM timesteps of `ddim_timesteps(T, steps)`.
+texture", tau_i the times of `objective.sampling_times(steps)`.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ if TYPE_CHECKING:
 
     from stages.model.batch import Conditions
     from stages.model.denoiser import Denoiser
-    from stages.model.schedule import NoiseSchedule
+    from stages.model.objective import Objective
 
 # A rendered pixel replaces the prediction only when all texels its lookup reads are defined.
 _DEFINED = 1.0 - 1e-3
@@ -39,9 +40,10 @@ _DEFINED = 1.0 - 1e-3
 
 @dataclass(frozen=True)
 class DiffusionSettings:
-    """Sampling of fill and completion (paper: 20 steps, 8 synchronised, re-noise 18)."""
+    """Sampling of fill and completion (the paper's diffusion: 20 steps, 8 synchronised,
+    re-noise 18; `sampling_defaults` gives each objective's)."""
 
-    steps: int = 20  # DDIM steps over 1..T
+    steps: int = 20  # sampler steps
     sync_steps: int = 8  # first steps with predictions fused in UV space (0: no synchronisation)
     renoise_steps: int = 18  # steps run per camera after re-noising the fused texture
     eta: float = 0.0  # DDIM stochasticity (0: deterministic)
@@ -58,6 +60,26 @@ class DiffusionSettings:
             raise ValueError(
                 f"renoise_steps must be in 1..steps = 1..{self.steps}, got {self.renoise_steps}"
             )
+
+
+def sampling_settings(
+    objective: Objective,
+    steps: int | None = None,
+    sync_steps: int | None = None,
+    renoise_steps: int | None = None,
+    eta: float = 0.0,
+    anchor_known: bool = False,
+) -> DiffusionSettings:
+    """Settings with every step count left None taken from the objective's
+    `sampling_defaults`: steps as given, synchronised steps at most that, and the re-noised
+    finish starting at the same step index as the defaults' (the paper's 20 / 8 / 18 re-noises
+    at step 2, so 10 steps re-noise 8)."""
+    default_steps, default_sync, default_renoise = objective.sampling_defaults
+    steps = default_steps if steps is None else steps
+    sync = min(default_sync, steps) if sync_steps is None else sync_steps
+    start = default_steps - default_renoise
+    renoise = min(max(steps - start, 1), steps) if renoise_steps is None else renoise_steps
+    return DiffusionSettings(steps, sync, renoise, eta, anchor_known)
 
 
 class TexelValues(NamedTuple):
@@ -164,7 +186,7 @@ class UVFusion:
 def synchronised_sample(
     model: Denoiser,
     conditions: Conditions,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     targets: torch.Tensor,
     settings: DiffusionSettings,
@@ -181,13 +203,13 @@ def synchronised_sample(
     import torch
 
     from stages.model.batch import to_albedo, to_model_space
-    from stages.model.sampler import ddim_sample, ddim_timesteps
+    from stages.model.sampler import sample
 
     steps, sync = settings.steps, settings.sync_steps
     common = {"steps": steps, "eta": settings.eta, "targets": targets,
               "anchor_known": settings.anchor_known}
     if fuse is None or sync == 0:
-        return ddim_sample(model, conditions, schedule, generator, **common).albedo
+        return sample(model, conditions, objective, generator, **common).albedo
 
     def fused(step: int, t: int, x0: torch.Tensor) -> torch.Tensor:
         images = to_albedo(x0).permute(0, 2, 3, 1).cpu().numpy()
@@ -195,13 +217,16 @@ def synchronised_sample(
         return to_model_space(out)
 
     # 1. Synchronised steps; the fused prediction after the last of them is the guidance.
-    guidance = ddim_sample(model, conditions, schedule, generator, x0_hook=fused,
-                           stop_step=sync, **common).z0
+    guided = sample(model, conditions, objective, generator, x0_hook=fused, stop_step=sync,
+                    **common)
+    if sync == steps:
+        return guided.albedo
     # 2. Re-noise the rendered guidance texture and finish per camera.
+    guidance = guided.z0
     start = steps - settings.renoise_steps
-    t_start = ddim_timesteps(schedule.num_timesteps, steps)[start]
+    t_start = objective.sampling_times(steps)[start]
     noise = torch.randn(tuple(guidance.shape), generator=generator).to(guidance.device,
                                                                       guidance.dtype)
-    z_t = schedule.add_noise(guidance, noise, t_start)
-    return ddim_sample(model, conditions, schedule, generator, z_t=z_t, start_step=start,
-                       **common).albedo
+    z_t = objective.add_noise(guidance, noise, t_start)
+    return sample(model, conditions, objective, generator, z_t=z_t, start_step=start,
+                  **common).albedo

@@ -24,7 +24,8 @@ class ModelConfig:
 
     The widths, levels and norm groups describe the small pixel-space UNet (`backbone="unet"`);
     the SD backbone takes its architecture from the local checkpoint and uses only `backbone`,
-    `sd_path`, `attention`, `attention_group`, `geometry` and `position_scale`.
+    `sd_path`, `attention`, `attention_group`, `geometry` and `position_scale` (and needs
+    `retrieval_heads` = 0).
     """
 
     backbone: Literal["unet", "sd"] = "unet"  # "unet": small pixel-space UNet; "sd": SD 2.1 unCLIP
@@ -40,6 +41,12 @@ class ModelConfig:
     position_scale: float = (
         10.0  # positions are multiplied by this (patch extents 0.05-0.3 -> O(1))
     )
+    # heads of the geometry retrieval layer (retrieval.py), unet only; 0: none; None: 4 for the
+    # unet, 0 for sd
+    retrieval_heads: int | None = None
+    retrieval_dim: int = 16  # query / key width per retrieval head
+    retrieval_size: int = 16  # retrieval cells per patch side (pixels pooled into cells)
+    geometry_width: int = 32  # width of the retrieval layer's geometry encoder
     embed_dim: int = 128  # width of the timestep + global (reference view) embedding
     reference_size: int = 64  # side the reference view is resized to before its encoder
     norm_groups: int = 8  # GroupNorm groups; every width must be divisible by it
@@ -58,6 +65,20 @@ class ModelConfig:
             )
         if self.attention not in ATTENTION_MODES:
             raise ValueError(f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
+        if self.retrieval_heads is None:
+            object.__setattr__(self, "retrieval_heads", 4 if self.backbone == "unet" else 0)
+        if self.retrieval_heads < 0 or min(self.retrieval_dim, self.retrieval_size,
+                                           self.geometry_width) < 1:
+            raise ValueError(
+                f"need retrieval_heads >= 0 and retrieval_dim, retrieval_size, geometry_width "
+                f">= 1, got {self.retrieval_heads}, {self.retrieval_dim}, "
+                f"{self.retrieval_size}, {self.geometry_width}"
+            )
+        if self.backbone == "sd" and self.retrieval_heads:
+            raise ValueError(
+                "the geometry retrieval layer belongs to the small unet backbone: set "
+                "retrieval_heads = 0 with backbone 'sd'"
+            )
         if self.attention_group < 0:
             raise ValueError(
                 f"attention_group must be >= 0 (0 = whole batch), got {self.attention_group}"

@@ -5,7 +5,7 @@ The training step and the sampler only use this interface:
 
     z0 = model.encode(x0)                       model-space images -> diffusion space
     encoded = model.encode_conditions(cond)     once per batch (frozen encoders only)
-    v = model(z_t, t, encoded)                  v prediction, same shape as z_t
+    out = model(z_t, t, encoded)                the objective's target (v, or x0), shape of z_t
     x = model.decode(z0)                        diffusion space -> model-space images
 
 and `model.latent_scale` (pixel side / diffusion-space side) to min-pool masks to its resolution.
@@ -34,7 +34,7 @@ class EncodedConditions(NamedTuple):
 
 
 class Denoiser(Protocol):
-    """A v-prediction network over a batch of patches (see the module docstring)."""
+    """A denoising network over a batch of patches (see the module docstring)."""
 
     config: ModelConfig
     latent_channels: int  # channels of z_t
@@ -55,5 +55,6 @@ class Denoiser(Protocol):
     def __call__(
         self, z_t: torch.Tensor, t: torch.Tensor, conditions: EncodedConditions
     ) -> torch.Tensor:
-        """z_t (B, latent_channels, h, w), t (B,) int64 in 1..T -> v, the shape of z_t."""
+        """z_t (B, latent_channels, h, w), t (B,) float network time (1000 x the objective's
+        time, `objective.network_time`) -> the objective's target, the shape of z_t."""
         ...

@@ -1,12 +1,13 @@
-"""The `train.model` artifact: a trained denoiser and its noise schedule (this module's file I/O).
+"""The `train.model` artifact: a trained denoiser and its objective (this module's file I/O).
 
 A folder with two files:
     model.safetensors  the weights to sample with (the EMA weights), under the backbone's own
                        state-dict names; frozen parameters (SD's VAE and image encoder) are left
                        out and come from the backbone's local source
-    config.json        {"format": "gloss.model", "version": 1,
+    config.json        {"format": "gloss.model", "version": 2,
                         "model": ModelConfig.to_dict(),
-                        "schedule": {"num_timesteps", "beta_min", "beta_max"} (scaled linear),
+                        "objective": Objective.to_dict() ({"name": "diffusion" | "flow" |
+                                     "posterior_flow", ...its settings}),
                         "training": {...} free-form training info (steps, seed, losses)}
 """
 
@@ -20,23 +21,22 @@ if TYPE_CHECKING:
     from torch import nn
 
     from stages.model.denoiser import Denoiser
-    from stages.model.schedule import NoiseSchedule
+    from stages.model.objective import Objective
 
 FORMAT = "gloss.model"
-VERSION = 1
+VERSION = 2
 
 
 def save_denoiser(
     folder: str | os.PathLike,
     model: nn.Module,
+    objective: Objective,
     *,
-    num_timesteps: int = 1000,
-    beta_min: float = 8.5e-4,
-    beta_max: float = 1.2e-2,
     training: dict[str, Any] | None = None,
 ) -> None:
     """Write `model` (a backbone from `stages.model.training.build_model`, with the weights to
-    sample with already in place, e.g. inside `ema.applied(model)`) and its schedule."""
+    sample with already in place, e.g. inside `ema.applied(model)`) and the objective it was
+    trained with."""
     from safetensors.torch import save_file
 
     from stages.io.artifacts import write_json
@@ -54,7 +54,7 @@ def save_denoiser(
         "format": FORMAT,
         "version": VERSION,
         "model": model.config.to_dict(),
-        "schedule": {"num_timesteps": num_timesteps, "beta_min": beta_min, "beta_max": beta_max},
+        "objective": objective.to_dict(),
         "training": training or {},
     }
     write_json(folder / "config.json", meta)
@@ -87,11 +87,11 @@ def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
     return model.to(device).eval()
 
 
-def load_schedule(folder: str | os.PathLike) -> NoiseSchedule:
-    """The noise schedule a model folder was trained with."""
-    from stages.model.schedule import scaled_linear_schedule
+def load_objective(folder: str | os.PathLike) -> Objective:
+    """The objective a model folder was trained with (its sampler samples it)."""
+    from stages.model.objective import objective_from_dict
 
-    return scaled_linear_schedule(**_read_config(Path(folder))["schedule"])
+    return objective_from_dict(_read_config(Path(folder))["objective"])
 
 
 def _read_config(folder: Path) -> dict[str, Any]:

@@ -1,6 +1,8 @@
-"""Training losses of `G_M` (paper 3.4, appendix B): the masked v-loss and the image-space loss.
+"""Training losses of `G_M` (paper 3.4, appendix B): the masked target loss and the image-space
+loss.
 
-The v-loss is restricted to pixels with ground truth; where the diffusion space is coarser than
+The target loss (MSE to the objective's target: v for diffusion, x0 for the flows) is restricted
+to pixels with ground truth; where the diffusion space is coarser than
 the pixels (SD latents) the mask is min-pooled, so a latent pixel counts only if every pixel under
 it is known (nearest-neighbour downsampling leaks hole colours into the loss, appendix B).
 
@@ -32,8 +34,9 @@ def min_pool(mask: torch.Tensor, factor: int) -> torch.Tensor:
     return -F.max_pool2d(-mask, factor)
 
 
-def masked_v_loss(v_pred: torch.Tensor, v_target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error || M_D (v_hat - v) ||^2 over the masked elements.
+def masked_mse(v_pred: torch.Tensor, v_target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error || M_D (v_hat - v) ||^2 over the masked elements (v: the objective's
+    target).
 
     v_pred, v_target : (B, C, h, w) float, diffusion space
     mask             : (B, 1, H, W) {0, 1} at pixel resolution (min-pooled to h x w when

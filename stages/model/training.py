@@ -6,10 +6,12 @@ validation and a preview, each a plain function the stage's outer loop calls:
     for step in range(start, steps):
         generator = step_generator(seed, step)           # everything random in this step
         batch = <pick the step's batch with generator>   # so the batch is f(seed, step) too
-        logs = training_step(model, optimizer, ema, batch, schedule, generator, settings)
+        logs = training_step(model, optimizer, ema, batch, objective, generator, settings)
 
-A training step draws, in this order and all from its generator: one timestep per patch
-t ~ U{1..T} (patches of a batch are at different noise levels, which is what lets clean
+A training step draws, in this order and all from its generator: the colour augmentation of the
+batch (`augment.colour_augment`, one transform for every patch and the reference, so the only
+way to the right colours is the batch's own references and kept pixels), one time per patch from
+the objective (patches of a batch are at different noise levels, which is what lets clean
 references and noisy targets share a batch at inference), the hidden masks, and the noise.
 """
 
@@ -25,14 +27,15 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
+from stages.model.augment import ColourAugment, colour_augment
 from stages.model.batch import PatchBatch, clean_target, make_conditions, to_albedo
 from stages.model.config import ModelConfig
 from stages.model.denoiser import Denoiser
 from stages.model.ema import EMA
-from stages.model.losses import masked_v_loss, structural_loss
+from stages.model.losses import masked_mse, structural_loss
 from stages.model.masks import MaskMixture, sample_hidden_masks
-from stages.model.sampler import ddim_sample
-from stages.model.schedule import NoiseSchedule
+from stages.model.objective import Objective, network_time
+from stages.model.sampler import sample
 
 ImageLoss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 """(pred, target, mask) -> scalar, images (B, 3, H, W) in [0, 1], mask (B, 1, H, W)."""
@@ -48,17 +51,18 @@ class TrainSettings:
     ema_decay: float = 0.999  # EMA decay after warm-up (paper: 0.999)
     grad_clip: float = 1.0  # max global gradient norm
     image_loss_weight: float = 1.0  # weight of the image-space loss; 0 disables it (ablation)
-    image_loss_max_t: int = 10  # image-space loss on patches with t < this (paper: t < 10)
+    image_loss_max_t: float = 10.0  # image-space loss where the network time 1000 t is below
     masks: MaskMixture = field(default_factory=MaskMixture)  # training mask mixture
+    colour: ColourAugment = field(default_factory=ColourAugment)  # per-batch colour transforms
     precision: Literal["fp32", "bf16"] = "fp32"  # autocast dtype of the model's forward pass
 
 
 class StepLosses(NamedTuple):
     """Losses of one batch (scalar tensors; `total` carries the graph)."""
 
-    total: torch.Tensor  # v_loss + image_loss_weight * image_loss
-    v_loss: torch.Tensor  # masked v-prediction MSE over known pixels
-    image_loss: torch.Tensor  # image-space loss over patches with t < image_loss_max_t (0 if none)
+    total: torch.Tensor  # target_loss + image_loss_weight * image_loss
+    target_loss: torch.Tensor  # masked MSE to the objective's target over known pixels
+    image_loss: torch.Tensor  # image-space loss of patches near t = 0 (0 if none)
     image_patches: int  # how many patches the image-space loss saw
 
 
@@ -67,7 +71,7 @@ class Preview(NamedTuple):
 
     given: torch.Tensor  # the masked albedo the model saw
     keep: torch.Tensor  # the keep mask
-    prediction: torch.Tensor  # the DDIM sample
+    prediction: torch.Tensor  # the sample
     truth: torch.Tensor  # the ground truth, black where unknown
 
 
@@ -112,42 +116,47 @@ def step_generator(seed: int, step: int) -> torch.Generator:
 def compute_losses(
     model: Denoiser,
     batch: PatchBatch,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     settings: TrainSettings,
     image_loss: ImageLoss = structural_loss,
+    augment: bool = True,
 ) -> StepLosses:
-    """Sample t, masks and noise from `generator` and compute the losses of one batch.
+    """Sample the colour transform, t, masks and noise from `generator` and compute the losses
+    of one batch (`augment=False`: no colour transform, for validation).
 
-    The model sees keep = known x (1 - hidden); the v-loss covers every known pixel (hidden or
+    The model sees keep = known x (1 - hidden); the loss covers every known pixel (hidden or
     not), min-pooled to the diffusion resolution.
     """
     device = batch.albedo.device
     b = batch.batch_size
-    # 1. One timestep per patch, hidden masks, then the noise (this order, one generator).
-    t = torch.randint(1, schedule.num_timesteps + 1, (b,), generator=generator).to(device)
+    # 1. Colour transform, one time per patch, hidden masks, then the noise (one generator).
+    if augment:
+        batch = colour_augment(batch, generator, settings.colour)
+    t = objective.training_times(b, generator)
     hidden = sample_hidden_masks(b, batch.albedo.shape[-1], generator, settings.masks)
     conditions = make_conditions(batch, batch.known * (1.0 - hidden.to(device)))
     with torch.no_grad():
         z0 = model.encode(clean_target(batch))
     eps = torch.randn(z0.shape, generator=generator).to(device)
-    # 2. Forward diffusion and the v target.
-    z_t = schedule.add_noise(z0, eps, t)
-    target = schedule.v_target(z0, eps, t)
-    # 3. Predict v and compare on known pixels.
+    # 2. The noisy input and the objective's target.
+    z_t = objective.add_noise(z0, eps, t)
+    target = objective.loss_target(z0, eps, t)
+    # 3. Predict and compare on known pixels.
+    times = network_time(t, z_t)
     with _autocast(device, settings.precision):
-        v = model(z_t, t, model.encode_conditions(conditions))
-    v = v.float()
-    v_loss = masked_v_loss(v, target, batch.known)
+        output = model(z_t, times, model.encode_conditions(conditions))
+    output = output.float()
+    target_loss = masked_mse(output, target, batch.known)
     # 4. Image-space loss on the predicted x0 of the patches near t = 0.
-    near = t < settings.image_loss_max_t
-    image = v.new_zeros(())
+    near = (times < settings.image_loss_max_t).cpu()
+    image = output.new_zeros(())
     if settings.image_loss_weight > 0 and bool(near.any()):
-        x0 = schedule.x0_from_v(z_t[near], v[near], t[near])
+        x0 = objective.predict(z_t[near], output[near], t[near]).x0
         predicted = (model.decode(x0) + 1.0) / 2.0  # no clamp: keep gradients at the bounds
         image = image_loss(predicted, batch.albedo[near], batch.known[near])
-    total = v_loss + settings.image_loss_weight * image
-    return StepLosses(total, v_loss, image, int(near.sum()))
+    total = target_loss + settings.image_loss_weight * image
+    return StepLosses(total, target_loss, image, int(near.sum()))
 
 
 def training_step(
@@ -155,18 +164,18 @@ def training_step(
     optimizer: torch.optim.Optimizer,
     ema: EMA,
     batch: PatchBatch,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     settings: TrainSettings,
     image_loss: ImageLoss = structural_loss,
 ) -> dict[str, float]:
     """One optimisation step: losses, backward, clipped AdamW update, EMA update.
 
-    returns {"loss", "v_loss", "image_loss", "image_patches", "grad_norm"} as floats
+    returns {"loss", "target_loss", "image_loss", "image_patches", "grad_norm"} as floats
     """
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    losses = compute_losses(model, batch, schedule, generator, settings, image_loss)
+    losses = compute_losses(model, batch, objective, generator, settings, image_loss)
     losses.total.backward()
     params = [p for p in model.parameters() if p.requires_grad]
     grad_norm = torch.nn.utils.clip_grad_norm_(params, settings.grad_clip)
@@ -174,7 +183,7 @@ def training_step(
     ema.update(model)
     return {
         "loss": float(losses.total.detach()),
-        "v_loss": float(losses.v_loss.detach()),
+        "target_loss": float(losses.target_loss.detach()),
         "image_loss": float(losses.image_loss.detach()),
         "image_patches": float(losses.image_patches),
         "grad_norm": float(grad_norm),
@@ -185,31 +194,31 @@ def training_step(
 def validate(
     model: Denoiser,
     batches: Iterable[PatchBatch],
-    schedule: NoiseSchedule,
+    objective: Objective,
     settings: TrainSettings,
     image_loss: ImageLoss = structural_loss,
     seed: int = 0,
 ) -> dict[str, float]:
-    """Mean losses over `batches` (each batch weighs the same). Batch i draws from
-    step_generator(seed, i), so calls at different training steps see the same t, masks and
-    noise and their losses are comparable. Run it on the raw model and again inside
-    `with ema.applied(model):` for the averaged weights.
+    """Mean losses over `batches` (each batch weighs the same), without colour augmentation.
+    Batch i draws from step_generator(seed, i), so calls at different training steps see the
+    same t, masks and noise and their losses are comparable. Run it on the raw model and again
+    inside `with ema.applied(model):` for the averaged weights.
 
-    returns {"loss", "v_loss", "batches"}
+    returns {"loss", "target_loss", "batches"}
     """
     model.eval()
-    totals, v_losses = [], []
+    totals, target_losses = [], []
     for i, batch in enumerate(batches):
         losses = compute_losses(
-            model, batch, schedule, step_generator(seed, i), settings, image_loss
+            model, batch, objective, step_generator(seed, i), settings, image_loss, augment=False
         )
         totals.append(float(losses.total))
-        v_losses.append(float(losses.v_loss))
+        target_losses.append(float(losses.target_loss))
     if not totals:
         raise ValueError("validate got no batches: pass at least one eval PatchBatch")
     return {
         "loss": sum(totals) / len(totals),
-        "v_loss": sum(v_losses) / len(v_losses),
+        "target_loss": sum(target_losses) / len(target_losses),
         "batches": float(len(totals)),
     }
 
@@ -218,13 +227,13 @@ def validate(
 def preview(
     model: Denoiser,
     batch: PatchBatch,
-    schedule: NoiseSchedule,
+    objective: Objective,
     generator: torch.Generator,
     settings: TrainSettings,
     steps: int = 20,
 ) -> Preview:
     """Hide parts of each patch with the training mask mixture and inpaint all patches jointly
-    with DDIM: the rows of the train stage's sample grid."""
+    with the objective's sampler: the rows of the train stage's sample grid."""
     model.eval()
     device = batch.albedo.device
     hidden = sample_hidden_masks(
@@ -232,11 +241,11 @@ def preview(
     )
     keep = batch.known * (1.0 - hidden.to(device))
     conditions = make_conditions(batch, keep)
-    sample = ddim_sample(model, conditions, schedule, generator, steps=steps)
+    result = sample(model, conditions, objective, generator, steps=steps)
     return Preview(
         given=to_albedo(conditions.masked_albedo) * batch.coverage,
         keep=keep.expand(-1, 3, -1, -1),
-        prediction=sample.albedo,
+        prediction=result.albedo,
         truth=batch.albedo * batch.known,
     )
 

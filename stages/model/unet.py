@@ -4,7 +4,9 @@ Input per patch (channels, in order): noisy albedo z_t (3) | masked albedo (3) |
 normals (3) | positions x `position_scale` (3); the geometry groups are left out when
 `config.geometry` is False. A sinusoidal timestep embedding plus a global embedding of the
 reference view (a small learned conv encoder standing in for the unCLIP image embedding) is added
-inside every residual block. Output: v prediction (3 channels). Attention
+inside every residual block. With `config.retrieval_heads` the geometry retrieval layer
+(`retrieval.GeometryRetrieval`: colours of the batch's kept pixels read out by geometry) adds its
+estimates to the input. Output: the objective's target (3 channels: v or x0). Attention
 (`attention.BatchMultiAttention`) sits at the levels listed in `config.attention_levels`, and in
 the middle block when the coarsest level is one of them. Diffusion runs directly on pixels:
 `encode` and `decode` are the identity.
@@ -22,6 +24,7 @@ from stages.model.attention import BatchMultiAttention
 from stages.model.batch import Conditions
 from stages.model.config import ModelConfig
 from stages.model.denoiser import EncodedConditions
+from stages.model.retrieval import GeometryRetrieval
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -102,10 +105,10 @@ class Stage(nn.Module):
 
 
 class PatchUNet(nn.Module):
-    """v-prediction UNet over a batch of patches (see the module docstring).
+    """Denoising UNet over a batch of patches (see the module docstring).
 
-    forward: z_t (B, 3, H, W) model space, t (B,) int64 in 1..T, `EncodedConditions`
-             -> v (B, 3, H, W); H and W multiples of `config.downsample_factor`
+    forward: z_t (B, 3, H, W) model space, t (B,) float network time (`objective.network_time`),
+             `EncodedConditions` -> (B, 3, H, W); H and W multiples of `config.downsample_factor`
     """
 
     latent_channels = 3
@@ -117,7 +120,9 @@ class PatchUNet(nn.Module):
             raise ValueError(f"PatchUNet needs backbone 'unet', got {config.backbone!r}")
         self.config = config
         ch, e = config.channels, config.embed_dim
+        self.retrieval = GeometryRetrieval(config) if config.retrieval_heads else None
         in_channels = self.latent_channels + sum(c for _, c in config.condition_channels)
+        in_channels += self.retrieval.out_channels if self.retrieval is not None else 0
         attn = set(config.attention_levels)
         last = config.levels - 1
 
@@ -189,7 +194,10 @@ class PatchUNet(nn.Module):
 
         emb = self.time_mlp(timestep_embedding(t, self.config.embed_dim))
         emb = emb + self.reference_encoder(conditions.reference[None])
-        x = self.conv_in(torch.cat([z_t, conditions.channels], dim=1))
+        features = conditions.channels
+        if self.retrieval is not None:
+            features = torch.cat([features, self.retrieval(features)], dim=1)
+        x = self.conv_in(torch.cat([z_t, features], dim=1))
         skips = []
         for i, stage in enumerate(self.down):
             x = stage(x, emb)

@@ -17,7 +17,7 @@ from stages.geometry.raycast import RayCaster
 from stages.geometry.sampling import sample_local_cameras
 from stages.model.ema import EMA
 from stages.model.folder import save_denoiser
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
 from stages.model.training import TrainSettings, build_model, make_optimizer, training_step
 from tests.apps.scenes import View, bumpy_ball, one_view, true_texture
 from tests.geometry.render_meshes import load_shared
@@ -66,11 +66,11 @@ def tiny_model_folder(tmp_path_factory: pytest.TempPathFactory, ball: Scene) -> 
     cameras = sample_local_cameras(ball.mesh, weights, 8, rng, resolution=16).cameras
     patches = render_patches(ball.mesh, ball.caster, cameras, ball.texture)
     batch = to_patch_batch(patches, ball.view.image)
-    schedule = scaled_linear_schedule()
+    objective = make_objective("diffusion")
     for step in range(3):
         generator = torch.Generator().manual_seed(step)
-        training_step(model, optimizer, ema, batch, schedule, generator, settings)
+        training_step(model, optimizer, ema, batch, objective, generator, settings)
     folder = tmp_path_factory.mktemp("model")
     with ema.applied(model):
-        save_denoiser(folder, model, training={"steps": 3})
+        save_denoiser(folder, model, objective, training={"steps": 3})
     return folder

@@ -1,6 +1,6 @@
-"""An oracle `Denoiser`: it predicts, for every target patch it was shown, the exact v of that
-patch's true albedo render, so fill and completion must reproduce the true texture wherever
-their cameras, batching, back-projection and blending are right.
+"""An oracle `Denoiser`: it predicts, for every target patch it was shown, the objective's exact
+target for that patch's true albedo render, so fill and completion must reproduce the true
+texture wherever their cameras, batching, back-projection and blending are right.
 
 Patches are recognised by their normal render (bit for bit): `register` renders the given
 cameras' patches from the true texture, and the pipeline under test renders the same cameras
@@ -22,7 +22,7 @@ from stages.geometry.raycast import RayCaster
 from stages.model.batch import Conditions
 from stages.model.config import ModelConfig
 from stages.model.denoiser import EncodedConditions
-from stages.model.schedule import NoiseSchedule
+from stages.model.objective import NETWORK_TIME_SCALE, Objective
 
 
 class OracleDenoiser:
@@ -31,8 +31,8 @@ class OracleDenoiser:
     latent_channels = 3
     latent_scale = 1
 
-    def __init__(self, schedule: NoiseSchedule) -> None:
-        self.schedule = schedule
+    def __init__(self, objective: Objective) -> None:
+        self.objective = objective
         self.config = ModelConfig(
             patch_size=16,
             channels=(16, 32),
@@ -63,18 +63,18 @@ class OracleDenoiser:
         return EncodedConditions(channels=conditions.normals, reference=conditions.reference)
 
     def __call__(
-        self, z_t: torch.Tensor, t: torch.Tensor, conditions: EncodedConditions
+        self, z_t: torch.Tensor, time: torch.Tensor, conditions: EncodedConditions
     ) -> torch.Tensor:
         self.calls += 1
-        v = torch.zeros_like(z_t)
-        ab = self.schedule.alpha_bars[t.cpu()].to(z_t.dtype)
+        out = torch.zeros_like(z_t)
+        t = time.double().cpu() / NETWORK_TIME_SCALE
         for b in range(len(z_t)):
-            if int(t[b]) <= 1:  # a clean reference: its output is discarded
+            if float(t[b]) <= self.objective.clean_time:  # a reference: output discarded
                 continue
             x0 = self.truth[_key(conditions.channels[b])]
-            a, s = ab[b].sqrt(), (1.0 - ab[b]).sqrt()
-            v[b] = (a * z_t[b] - x0) / s  # so that x0_from_v(z_t, v, t) = x0 exactly
-        return v
+            eps = self.objective.with_x0(z_t[b : b + 1], x0[None], float(t[b])).eps
+            out[b] = self.objective.loss_target(x0[None], eps, float(t[b]))[0]
+        return out
 
 
 def _key(normals: torch.Tensor) -> bytes:

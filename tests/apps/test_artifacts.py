@@ -20,36 +20,39 @@ from stages.apps.artifacts import (
 )
 from stages.geometry.cameras import Camera
 from stages.io.images import write_png
-from stages.model.folder import load_denoiser, load_schedule, save_denoiser
+from stages.model.folder import load_denoiser, load_objective, save_denoiser
+from stages.model.objective import make_objective
 from stages.model.training import build_model
 from tests.model.synthetic import synthetic_batch, tiny_config
 
 
-def test_a_model_folder_round_trips_weights_and_schedule(tmp_path):
+def test_a_model_folder_round_trips_weights_and_objective(tmp_path):
     torch.manual_seed(0)
     model = build_model(tiny_config())
-    save_denoiser(tmp_path, model, num_timesteps=500, training={"steps": 7})
+    objective = make_objective("diffusion", num_timesteps=500)
+    save_denoiser(tmp_path, model, objective, training={"steps": 7})
     loaded = load_denoiser(tmp_path)
     assert loaded.config == model.config and not loaded.training
     for (name, a), (_, b) in zip(
         model.state_dict().items(), loaded.state_dict().items(), strict=True
     ):
         assert torch.equal(a, b), name
-    schedule = load_schedule(tmp_path)
-    assert schedule.num_timesteps == 500
+    assert load_objective(tmp_path).to_dict() == objective.to_dict()
+    assert load_objective(tmp_path).schedule.num_timesteps == 500
     meta = json.loads((tmp_path / "config.json").read_text())
     assert meta["format"] == "gloss.model" and meta["training"] == {"steps": 7}
     batch = synthetic_batch(2, 16)
     from stages.model.batch import make_conditions
 
     enc = loaded.encode_conditions(make_conditions(batch, batch.known))
-    assert loaded(torch.zeros(2, 3, 16, 16), torch.tensor([5, 9]), enc).shape == (2, 3, 16, 16)
+    time = torch.tensor([5.0, 9.0])
+    assert loaded(torch.zeros(2, 3, 16, 16), time, enc).shape == (2, 3, 16, 16)
 
 
 def test_model_folders_that_do_not_fit_are_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"holds no model .config.json missing."):
         load_denoiser(tmp_path)
-    save_denoiser(tmp_path, build_model(tiny_config()))
+    save_denoiser(tmp_path, build_model(tiny_config()), make_objective("posterior_flow"))
     meta = json.loads((tmp_path / "config.json").read_text())
     meta["model"]["channels"] = [16, 48]
     (tmp_path / "config.json").write_text(json.dumps(meta))
@@ -57,8 +60,8 @@ def test_model_folders_that_do_not_fit_are_refused(tmp_path):
         load_denoiser(tmp_path)
     meta["format"] = "other"
     (tmp_path / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=r"expected gloss.model version 1"):
-        load_schedule(tmp_path)
+    with pytest.raises(ValueError, match=r"expected gloss.model version 2"):
+        load_objective(tmp_path)
 
 
 def test_texture_folders_round_trip_their_png_codes(tmp_path):

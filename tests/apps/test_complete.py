@@ -25,11 +25,11 @@ from stages.apps.complete import (
 from stages.apps.coverage import CameraSettings
 from stages.apps.inpaint import reference_pool
 from stages.metrics.image import psnr
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
 from tests.apps.conftest import PATCH
 from tests.apps.oracle import OracleDenoiser
 
-SCHEDULE = scaled_linear_schedule()
+OBJECTIVE = make_objective("diffusion")
 SETTINGS = CompletionSettings(cameras=CameraSettings(resolution=PATCH))
 
 
@@ -37,7 +37,7 @@ def _complete(scene, truth, partial, alpha, settings=SETTINGS):
     plan = plan_completion(
         scene.mesh, scene.caster, scene.texels, alpha, np.random.default_rng(0), settings
     )
-    oracle = OracleDenoiser(SCHEDULE)
+    oracle = OracleDenoiser(OBJECTIVE)
     oracle.register(
         scene.mesh, scene.caster, [plan.cameras.cameras[c] for b in plan.batches for c in b], truth
     )
@@ -59,7 +59,7 @@ def _complete(scene, truth, partial, alpha, settings=SETTINGS):
         partial,
         reference_pool(brush),
         oracle,
-        SCHEDULE,
+        OBJECTIVE,
         torch.Generator().manual_seed(0),
         settings,
         progress=lambda done, total: seen.append((done, total)),

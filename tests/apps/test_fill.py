@@ -20,12 +20,12 @@ from stages.apps.fill import (
 )
 from stages.apps.inpaint import reference_pool
 from stages.metrics.image import psnr
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
 from tests.apps.conftest import PATCH
 from tests.apps.oracle import OracleDenoiser
 from tests.apps.scenes import true_texture
 
-SCHEDULE = scaled_linear_schedule()
+OBJECTIVE = make_objective("diffusion")
 SETTINGS = FillSettings(cameras=CameraSettings(resolution=PATCH))
 SAMPLING = PatchSampling(count=16, resolution=PATCH)
 
@@ -47,7 +47,7 @@ def _fill(scene, selection, truth, old, alpha, brush, channel="albedo"):
     plan = plan_fill(
         scene.mesh, scene.caster, scene.texels, selection, np.random.default_rng(0), SETTINGS
     )
-    oracle = OracleDenoiser(SCHEDULE)
+    oracle = OracleDenoiser(OBJECTIVE)
     oracle.register(
         scene.mesh, scene.caster, [plan.cameras.cameras[c] for b in plan.batches for c in b], truth
     )
@@ -59,7 +59,7 @@ def _fill(scene, selection, truth, old, alpha, brush, channel="albedo"):
         alpha,
         reference_pool(brush, channel),
         oracle,
-        SCHEDULE,
+        OBJECTIVE,
         torch.Generator().manual_seed(0),
         SETTINGS,
     )

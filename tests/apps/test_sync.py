@@ -12,14 +12,20 @@ from stages.apps.coverage import (
     camera_set,
     candidate_cameras,
 )
-from stages.apps.sync import DiffusionSettings, UVFusion, fuse_patches, synchronised_sample
+from stages.apps.sync import (
+    DiffusionSettings,
+    UVFusion,
+    fuse_patches,
+    sampling_settings,
+    synchronised_sample,
+)
 from stages.geometry.patches import render_patches, to_patch_batch
 from stages.model.batch import make_conditions
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
 from tests.apps.conftest import PATCH
 from tests.apps.oracle import OracleDenoiser
 
-SCHEDULE = scaled_linear_schedule()
+OBJECTIVE = make_objective("diffusion")
 
 
 def test_fuse_patches_takes_weighted_means_per_texel():
@@ -77,9 +83,9 @@ def test_uv_fusion_makes_overlapping_targets_agree(ball):
     assert out[0].max() > 0.25 and out[0].min() == pytest.approx(0.2, abs=1e-6)
 
 
-def _oracle_batch(scene):
+def _oracle_batch(scene, objective=OBJECTIVE):
     cams, projections = _overlapping_pair(scene)
-    oracle = OracleDenoiser(SCHEDULE)
+    oracle = OracleDenoiser(objective)
     oracle.register(scene.mesh, scene.caster, cams, scene.texture)
     patches = render_patches(
         scene.mesh, scene.caster, cams, scene.texture, np.zeros(scene.texture.shape[:2], np.float32)
@@ -98,7 +104,7 @@ def test_synchronised_sampling_stops_after_the_sync_steps_and_finishes(ball, syn
     albedo = synchronised_sample(
         oracle,
         conditions,
-        SCHEDULE,
+        OBJECTIVE,
         torch.Generator().manual_seed(0),
         torch.ones(2, dtype=torch.bool),
         settings,
@@ -106,6 +112,29 @@ def test_synchronised_sampling_stops_after_the_sync_steps_and_finishes(ball, syn
     )
     assert oracle.calls == calls
     np.testing.assert_allclose(albedo.permute(0, 2, 3, 1).numpy(), truth, atol=1e-4)
+
+
+@pytest.mark.parametrize(("steps", "sync", "renoise", "calls", "atol"),
+                         [(5, 1, 4, 5, 1e-4), (1, 1, 1, 1, 1e-2), (5, 0, 4, 5, 1e-4)])
+def test_posterior_flow_fuses_the_mean_then_finishes(ball, steps, sync, renoise, calls, atol):
+    objective = make_objective("posterior_flow")
+    oracle, conditions, truth, fusion = _oracle_batch(ball, objective)
+    albedo = synchronised_sample(
+        oracle, conditions, objective, torch.Generator().manual_seed(0),
+        torch.ones(2, dtype=torch.bool), DiffusionSettings(steps, sync, renoise), fusion)
+    # the mean alone (steps 1) is returned as fused: texel resampling blurs it a little
+    assert oracle.calls == calls
+    np.testing.assert_allclose(albedo.permute(0, 2, 3, 1).numpy(), truth, atol=atol)
+
+
+def test_sampling_settings_follow_the_objective():
+    posterior, diffusion = make_objective("posterior_flow"), make_objective("diffusion")
+    assert sampling_settings(posterior) == DiffusionSettings(5, 1, 4)
+    assert sampling_settings(posterior, steps=1) == DiffusionSettings(1, 1, 1)
+    assert sampling_settings(diffusion) == DiffusionSettings(20, 8, 18)
+    assert sampling_settings(diffusion, steps=10) == DiffusionSettings(10, 8, 8)
+    assert sampling_settings(diffusion, 10, 2, 5, 0.5, True) == DiffusionSettings(
+        10, 2, 5, 0.5, True)
 
 
 def test_diffusion_settings_are_checked():

@@ -8,8 +8,8 @@ from safetensors.torch import save_file
 
 from stages.model.losses import (
     gradient_loss,
+    masked_mse,
     masked_ssim,
-    masked_v_loss,
     min_pool,
     structural_loss,
 )
@@ -34,26 +34,26 @@ def test_min_pool_marks_a_block_unknown_if_any_pixel_is():
         min_pool(mask, 3)
 
 
-def test_masked_v_loss_value_and_ignores_unknown_pixels():
+def test_masked_mse_value_and_ignores_unknown_pixels():
     g = torch.Generator().manual_seed(0)
     target = torch.randn(2, 3, 8, 8, generator=g)
     pred = target.clone()
     mask = _half_mask(2, 8)
     pred[..., :4] += 0.5  # error 0.5 on every known element
-    assert float(masked_v_loss(pred, target, mask)) == pytest.approx(0.25, rel=1e-6)
+    assert float(masked_mse(pred, target, mask)) == pytest.approx(0.25, rel=1e-6)
     scrambled = pred.clone()
     scrambled[..., 4:] = torch.randn(2, 3, 8, 4, generator=g) * 100  # unknown pixels
-    assert float(masked_v_loss(scrambled, target, mask)) == pytest.approx(0.25, rel=1e-6)
-    assert float(masked_v_loss(pred, target, torch.zeros_like(mask))) == 0.0
+    assert float(masked_mse(scrambled, target, mask)) == pytest.approx(0.25, rel=1e-6)
+    assert float(masked_mse(pred, target, torch.zeros_like(mask))) == 0.0
 
 
-def test_masked_v_loss_min_pools_a_pixel_mask_to_latent_size():
+def test_masked_mse_min_pools_a_pixel_mask_to_latent_size():
     target = torch.zeros(1, 4, 2, 2)
     pred = torch.ones(1, 4, 2, 2)
     mask = torch.ones(1, 1, 16, 16)
     mask[0, 0, 0, 0] = 0.0  # one unknown pixel removes the whole top-left latent
     pred[..., 0, 0] = 1000.0
-    assert float(masked_v_loss(pred, target, mask)) == pytest.approx(1.0)
+    assert float(masked_mse(pred, target, mask)) == pytest.approx(1.0)
 
 
 def test_structural_loss_ignores_unknown_pixels_and_grows_with_error():

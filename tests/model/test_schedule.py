@@ -1,4 +1,6 @@
-"""The scaled-linear schedule matches appendix C; v, x0 and eps convert exactly."""
+"""The scaled-linear schedule matches appendix C, its zero-terminal-SNR rescaling matches Lin et
+al.; every objective's noising, target and prediction convert exactly and its sampling times
+are what its module says."""
 
 from __future__ import annotations
 
@@ -7,8 +9,8 @@ import math
 import pytest
 import torch
 
-from stages.model.sampler import ddim_timesteps
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import OBJECTIVES, make_objective, objective_from_dict
+from stages.model.schedule import rescale_zero_terminal_snr, scaled_linear_schedule
 
 
 def test_schedule_values_at_t1_and_tT_match_the_formulas():
@@ -36,44 +38,83 @@ def test_schedule_values_at_t1_and_tT_match_the_formulas():
     torch.testing.assert_close(schedule.alpha_bars, torch.cumprod(schedule.alphas, 0))
 
 
-def test_x0_and_eps_recovered_from_v_and_z_t():
+def test_zero_terminal_snr_rescaling():
     schedule = scaled_linear_schedule()
+    rescaled = rescale_zero_terminal_snr(schedule)
+    assert float(rescaled.alpha_bars[1000]) == 0.0 and float(rescaled.betas[1000]) == 1.0
+    assert float(rescaled.alpha_bars[1]) == pytest.approx(float(schedule.alpha_bars[1]), abs=1e-15)
+    assert bool((rescaled.alpha_bars[1:] < rescaled.alpha_bars[:-1]).all())
+    torch.testing.assert_close(rescaled.alpha_bars, torch.cumprod(rescaled.alphas, 0))
+    # Lin et al.: sqrt(bar(alpha)) is an affine map of the original's
+    old, new = schedule.alpha_bars[1:].sqrt(), rescaled.alpha_bars[1:].sqrt()
+    slope = (new[0] - new[-1]) / (old[0] - old[-1])
+    torch.testing.assert_close(new, (old - old[-1]) * slope, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("name", OBJECTIVES)
+def test_prediction_recovers_x0_and_eps_from_the_target(name):
+    objective = make_objective(name)
     g = torch.Generator().manual_seed(0)
     x0 = torch.randn(5, 3, 4, 4, generator=g, dtype=torch.float64)
     eps = torch.randn(5, 3, 4, 4, generator=g, dtype=torch.float64)
-    t = torch.tensor([1, 2, 500, 999, 1000])
-    z_t = schedule.add_noise(x0, eps, t)
-    v = schedule.v_target(x0, eps, t)
-    torch.testing.assert_close(schedule.x0_from_v(z_t, v, t), x0, atol=1e-13, rtol=0)
-    torch.testing.assert_close(schedule.eps_from_v(z_t, v, t), eps, atol=1e-13, rtol=0)
-    torch.testing.assert_close(schedule.eps_from_x0(z_t, x0, t), eps, atol=1e-10, rtol=0)
-    # the coefficients: z_t at t = T is almost pure noise
-    a = math.sqrt(float(schedule.alpha_bars[1000]))
-    torch.testing.assert_close(z_t[4], a * x0[4] + math.sqrt(1 - a * a) * eps[4])
+    t = torch.tensor([0.001, 0.002, 0.2, 0.35, 0.999], dtype=torch.float64)
+    z_t = objective.add_noise(x0, eps, t)
+    p = objective.predict(z_t, objective.loss_target(x0, eps, t), t)
+    torch.testing.assert_close(p.x0, x0, atol=1e-10, rtol=0)
+    torch.testing.assert_close(p.eps, eps, atol=1e-8, rtol=0)
+    q = objective.with_x0(z_t, x0, t)
+    torch.testing.assert_close(q.eps, eps, atol=1e-8, rtol=0)
+    assert objective_from_dict(objective.to_dict()).to_dict() == objective.to_dict()
 
 
-def test_scalar_t_and_float32_follow_the_input():
-    schedule = scaled_linear_schedule()
-    x0 = torch.ones(2, 3, 2, 2)
-    z = schedule.add_noise(x0, torch.zeros_like(x0), 1)
-    assert z.dtype == torch.float32
-    torch.testing.assert_close(z, torch.full_like(x0, math.sqrt(1 - 8.5e-4)))
+def test_the_start_of_sampling_carries_no_information_about_x0():
+    x0 = torch.full((2, 3, 4, 4), 0.7)
+    noise = torch.randn(2, 3, 4, 4, generator=torch.Generator().manual_seed(0))
+    for name in ("diffusion", "flow"):  # pure noise at t = 1 (zero terminal SNR)
+        objective = make_objective(name)
+        torch.testing.assert_close(objective.add_noise(x0, noise, 1.0), noise)
+    posterior = make_objective("posterior_flow")  # the mean stage sees nothing at all
+    assert torch.equal(posterior.add_noise(x0, noise, 1.0), torch.zeros_like(x0))
+    legacy = make_objective("diffusion", zero_terminal_snr=False)  # SD's schedule leaks x0
+    leak = legacy.add_noise(x0, noise, 1.0) - noise * (1 - 0.0047) ** 0.5
+    assert float(leak.mean()) == pytest.approx(0.7 * 0.0047**0.5, rel=0.01)
 
 
-def test_timesteps_outside_the_schedule_are_rejected():
-    schedule = scaled_linear_schedule()
-    x = torch.zeros(2, 3, 2, 2)
-    with pytest.raises(ValueError, match=r"timesteps must lie in 0\.\.1000 .* got 1\.\.1001"):
-        schedule.add_noise(x, x, torch.tensor([1, 1001]))
-    with pytest.raises(ValueError, match=r"t must be one int or \(B,\) = \(2,\) timesteps"):
-        schedule.add_noise(x, x, torch.tensor([1, 2, 3]))
-    with pytest.raises(ValueError, match="eps_from_x0 needs t >= 1"):
-        schedule.eps_from_x0(x, x, 0)
-
-
-def test_ddim_timesteps_use_trailing_spacing():
-    assert ddim_timesteps(1000, 4) == [1000, 750, 500, 250]
-    steps = ddim_timesteps(1000, 20)
-    assert steps[0] == 1000 and steps[-1] == 50 and len(set(steps)) == 20
+def test_sampling_times():
+    diffusion = make_objective("diffusion")
+    assert diffusion.sampling_times(4) == [1.0, 0.75, 0.5, 0.25]  # trailing spacing
+    times = diffusion.sampling_times(20)
+    assert times[0] == 1.0 and times[-1] == 0.05 and len(set(times)) == 20
     with pytest.raises(ValueError, match=r"steps must be in 1\.\.1000, got 0"):
-        ddim_timesteps(1000, 0)
+        diffusion.sampling_times(0)
+    assert make_objective("flow").sampling_times(4) == [1.0, 0.75, 0.5, 0.25]
+    shifted = make_objective("flow", shift=3.0).sampling_times(4)
+    assert shifted[0] == 1.0 and shifted[2] == pytest.approx(0.75)  # 3 x 0.5 / (1 + 2 x 0.5)
+    posterior = make_objective("posterior_flow", detail_time=0.4)
+    assert posterior.sampling_times(1) == [1.0]
+    assert posterior.sampling_times(5) == pytest.approx([1.0, 0.4, 0.3, 0.2, 0.1])
+
+
+def test_training_times_cover_what_sampling_visits():
+    g = torch.Generator().manual_seed(0)
+    t = make_objective("diffusion").training_times(4000, g)
+    assert float(t.min()) == pytest.approx(0.001) and float(t.max()) == 1.0
+    t = make_objective("posterior_flow", mean_share=0.5, detail_time=0.4).training_times(4000, g)
+    at_mean = t == 1.0
+    assert 0.45 < float(at_mean.double().mean()) < 0.55
+    assert float(t[~at_mean].max()) <= 0.4 and float(t[~at_mean].min()) >= 1e-3
+    t = make_objective("flow").training_times(4000, g)
+    assert 0.45 < float(t.median()) < 0.55 and float(t.min()) > 0 and float(t.max()) <= 1
+
+
+def test_times_outside_0_1_are_rejected():
+    objective = make_objective("flow")
+    x = torch.zeros(2, 3, 2, 2)
+    with pytest.raises(ValueError, match=r"times must lie in \[0, 1\], got 0\.1\.\.1\.5"):
+        objective.add_noise(x, x, torch.tensor([0.1, 1.5]))
+    with pytest.raises(ValueError, match=r"t must be one float or \(B,\) = \(2,\) times"):
+        objective.add_noise(x, x, torch.tensor([0.1, 0.2, 0.3]))
+    with pytest.raises(ValueError, match="with_x0 needs t > 0"):
+        objective.with_x0(x, x, 0.0)
+    with pytest.raises(ValueError, match="objective must be one of"):
+        make_objective("score")

@@ -11,8 +11,8 @@ from stages.model.batch import make_conditions
 from stages.model.checkpoint import latest_checkpoint, restore_checkpoint, save_checkpoint
 from stages.model.config import ModelConfig
 from stages.model.ema import EMA
-from stages.model.sampler import ddim_sample
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.objective import make_objective
+from stages.model.sampler import sample
 from stages.model.training import (
     TrainSettings,
     build_model,
@@ -98,10 +98,10 @@ def test_sd_backbone_trains_samples_and_checkpoints_without_its_frozen_parts(tmp
     trainable = {id(p) for p in model.parameters() if p.requires_grad}
     assert not any(id(p) in trainable for p in model.vae.parameters())
     assert not any(name.startswith("vae.") for name in ema.shadow)
-    schedule = scaled_linear_schedule()
+    objective = make_objective("diffusion")
     batch = synthetic_batch(2, 16)
     before = model.unet.conv_in.weight.detach().clone()
-    logs = training_step(model, optimizer, ema, batch, schedule, step_generator(0, 0), settings)
+    logs = training_step(model, optimizer, ema, batch, objective, step_generator(0, 0), settings)
     assert logs["image_patches"] == 2 and logs["image_loss"] > 0
     # the new condition channels of conv_in learn
     assert float((model.unet.conv_in.weight.detach() - before)[:, 4:].abs().max()) > 0
@@ -119,8 +119,8 @@ def test_sd_backbone_trains_samples_and_checkpoints_without_its_frozen_parts(tmp
 
     conditions = make_conditions(batch, batch.known)
     targets = torch.tensor([True, False])
-    result = ddim_sample(
-        model, conditions, schedule, torch.Generator().manual_seed(0), steps=2, targets=targets
+    result = sample(
+        model, conditions, objective, torch.Generator().manual_seed(0), steps=2, targets=targets
     )
     assert result.albedo.shape == (1, 3, 16, 16) and result.z0.shape == (1, 4, 8, 8)
 

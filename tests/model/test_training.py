@@ -15,7 +15,8 @@ from stages.model.checkpoint import (
     save_checkpoint,
 )
 from stages.model.ema import EMA
-from stages.model.schedule import scaled_linear_schedule
+from stages.model.augment import ColourAugment
+from stages.model.objective import OBJECTIVES, make_objective
 from stages.model.training import (
     TrainSettings,
     build_model,
@@ -28,7 +29,7 @@ from stages.model.training import (
 )
 from tests.model.synthetic import synthetic_batch, tiny_config
 
-SCHEDULE = scaled_linear_schedule()
+OBJECTIVE = make_objective("diffusion")
 
 
 def _fresh(config, settings, seed=0):
@@ -42,7 +43,7 @@ def _run(model, optimizer, ema, settings, steps, seed=0):
     for step in steps:
         g = step_generator(seed, step)
         batch = synthetic_batch(4, 16, seed=int(torch.randint(0, 3, (), generator=g)))
-        training_step(model, optimizer, ema, batch, SCHEDULE, g, settings)
+        training_step(model, optimizer, ema, batch, OBJECTIVE, g, settings)
 
 
 def test_step_generator_depends_on_seed_and_step_only():
@@ -52,17 +53,19 @@ def test_step_generator_depends_on_seed_and_step_only():
     assert not torch.equal(a, torch.rand(3, generator=step_generator(8, 10)))
 
 
-def test_overfitting_a_fixed_batch_halves_the_loss():
-    settings = TrainSettings(lr=3e-3)
+@pytest.mark.parametrize("name", OBJECTIVES)
+def test_overfitting_a_fixed_batch_halves_the_loss(name):
+    objective = make_objective(name)
+    settings = TrainSettings(lr=3e-3, colour=ColourAugment(probability=0.0))
     model, optimizer, ema = _fresh(tiny_config(), settings)
     batch = synthetic_batch(4, 16)
-    before = validate(model, [batch] * 4, SCHEDULE, settings)["v_loss"]
-    for step in range(40):
-        training_step(model, optimizer, ema, batch, SCHEDULE, step_generator(0, step), settings)
-    after = validate(model, [batch] * 4, SCHEDULE, settings)["v_loss"]
+    before = validate(model, [batch] * 4, objective, settings)["target_loss"]
+    for step in range(60):
+        training_step(model, optimizer, ema, batch, objective, step_generator(0, step), settings)
+    after = validate(model, [batch] * 4, objective, settings)["target_loss"]
     assert after < 0.5 * before, (before, after)
     with ema.applied(model):
-        assert validate(model, [batch] * 4, SCHEDULE, settings)["v_loss"] < 0.6 * before
+        assert validate(model, [batch] * 4, objective, settings)["target_loss"] < 0.6 * before
 
 
 def test_resume_from_checkpoint_equals_uninterrupted_training(tmp_path):
@@ -156,8 +159,8 @@ def test_losses_ignore_albedo_where_there_is_no_ground_truth():
     scrambled = PatchBatch(
         **{**batch.__dict__, "albedo": torch.where(batch.known > 0, batch.albedo, torch.rand(1))}
     )
-    a = compute_losses(model, batch, SCHEDULE, step_generator(0, 0), settings)
-    b = compute_losses(model, scrambled, SCHEDULE, step_generator(0, 0), settings)
+    a = compute_losses(model, batch, OBJECTIVE, step_generator(0, 0), settings)
+    b = compute_losses(model, scrambled, OBJECTIVE, step_generator(0, 0), settings)
     assert a.image_patches == 4
     assert float(a.image_loss.detach()) > 0
     assert float(a.total.detach()) == pytest.approx(float(b.total.detach()), abs=1e-6)
@@ -167,22 +170,24 @@ def test_validate_is_repeatable_and_bf16_trains():
     settings = TrainSettings(precision="bf16")
     model, optimizer, ema = _fresh(tiny_config(), settings)
     batches = [synthetic_batch(4, 16, seed=s) for s in range(2)]
-    first = validate(model, batches, SCHEDULE, settings)
-    assert first == validate(model, batches, SCHEDULE, settings)
+    first = validate(model, batches, OBJECTIVE, settings)
+    assert first == validate(model, batches, OBJECTIVE, settings)
     assert first["batches"] == 2
     logs = training_step(
-        model, optimizer, ema, batches[0], SCHEDULE, step_generator(0, 0), settings
+        model, optimizer, ema, batches[0], OBJECTIVE, step_generator(0, 0), settings
     )
-    assert set(logs) == {"loss", "v_loss", "image_loss", "image_patches", "grad_norm"}
+    assert set(logs) == {"loss", "target_loss", "image_loss", "image_patches", "grad_norm"}
     assert all(torch.isfinite(torch.tensor(v)) for v in logs.values())
     with pytest.raises(ValueError, match="validate got no batches"):
-        validate(model, [], SCHEDULE, settings)
+        validate(model, [], OBJECTIVE, settings)
 
 
 def test_preview_rows():
     settings = TrainSettings()
     model, _, _ = _fresh(tiny_config(), settings)
-    rows = preview(model, synthetic_batch(3, 16), SCHEDULE, step_generator(0, 0), settings, steps=2)
+    rows = preview(
+        model, synthetic_batch(3, 16), OBJECTIVE, step_generator(0, 0), settings, steps=2
+    )
     for row in rows:
         assert row.shape == (3, 3, 16, 16)
         assert float(row.min()) >= 0 and float(row.max()) <= 1

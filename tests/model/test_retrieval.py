@@ -1,0 +1,71 @@
+"""The geometry retrieval layer reads colours out of the batch's kept cells: convex combinations
+of them (so it follows any palette), by geometry, within attention groups."""
+
+from __future__ import annotations
+
+import torch
+
+from stages.model.batch import make_conditions
+from stages.model.retrieval import GeometryRetrieval
+from stages.model.unet import PatchUNet
+from tests.model.synthetic import synthetic_batch, tiny_config
+
+
+def _channels(batch, keep, geometry=True):
+    model = PatchUNet(tiny_config(geometry=geometry))
+    return model.encode_conditions(make_conditions(batch, keep)).channels
+
+
+def test_output_layout_and_a_one_colour_batch_comes_back_as_that_colour():
+    torch.manual_seed(0)
+    layer = GeometryRetrieval(tiny_config())
+    batch = synthetic_batch(4, 16)
+    full = batch.__class__(**{**batch.__dict__, "albedo": torch.full_like(batch.albedo, 0.25)})
+    out = layer(_channels(full, full.known))
+    assert out.shape == (4, 3 * 4 + 1, 16, 16)
+    torch.testing.assert_close(out[:, :12], torch.full_like(out[:, :12], -0.5))  # 2 x 0.25 - 1
+    assert torch.equal(out[:, 12], torch.ones_like(out[:, 12]))
+
+
+def test_retrieved_colours_follow_an_affine_recolouring_of_the_batch():
+    torch.manual_seed(0)
+    layer = GeometryRetrieval(tiny_config())
+    batch = synthetic_batch(4, 16)
+    keep = batch.known
+    channels = _channels(batch, keep)
+    recoloured = channels.clone()
+    gain, offset = torch.tensor([0.5, -0.3, 0.8]), torch.tensor([0.2, 0.1, -0.4])
+    recoloured[:, :3] = channels[:, :3] * gain[:, None, None] + offset[:, None, None]
+    a, b = layer(channels), layer(recoloured)
+    expected = a[:, :12].reshape(4, 4, 3, 16, 16) * gain[:, None, None] + offset[:, None, None]
+    torch.testing.assert_close(b[:, :12].reshape(4, 4, 3, 16, 16), expected, atol=1e-5, rtol=0)
+
+
+def test_per_patch_retrieval_sees_only_its_own_patch():
+    torch.manual_seed(0)
+    batch = synthetic_batch(3, 16)
+    keep = batch.known.clone()
+    keep[0] = 0  # patch 0 keeps nothing
+    joint = GeometryRetrieval(tiny_config())
+    alone = GeometryRetrieval(tiny_config(attention="per_patch"))
+    alone.load_state_dict(joint.state_dict())
+    channels = _channels(batch, keep)
+    out_joint, out_alone = joint(channels).detach(), alone(channels).detach()
+    assert float(out_joint[0, 12].min()) == 1.0 and float(out_joint[0, :12].abs().max()) > 0
+    assert float(out_alone[0].abs().max()) == 0.0  # no support, no colour
+    assert float(out_alone[1:, 12].min()) == 1.0
+
+
+def test_without_geometry_every_head_returns_the_mean_kept_colour():
+    torch.manual_seed(0)
+    layer = GeometryRetrieval(tiny_config(geometry=False))
+    assert layer.encoder is None
+    batch = synthetic_batch(2, 16)
+    full = batch.__class__(**{**batch.__dict__, "known": batch.coverage})
+    channels = _channels(full, full.coverage, geometry=False)
+    out = layer(channels)
+    # the mean over fully kept cells, the same for every cell and head
+    cells = torch.nn.functional.adaptive_avg_pool2d(channels[:, 3:4], 16) >= 0.999
+    colour = channels[:, :3].permute(0, 2, 3, 1)[cells[:, 0]].mean(0)
+    torch.testing.assert_close(out[:, :3].mean((2, 3)), colour.expand(2, 3), atol=1e-5, rtol=0)
+    assert float(out[:, :12].detach().std((0, 2, 3)).max()) < 1e-5
