@@ -4,6 +4,15 @@ weights for the local cameras of build_patches.
 A texel receives a view's albedo when its surface point is visible from the camera (depth test),
 not too grazing, away from silhouettes, and the de-lighting was confident there. Face weights
 favour faces that are both large and well seen (sqrt(area x confident pixels), normalised).
+
+A view coarser than the texture (one pixel spreads over several texels) leaves a hole of a
+pixel's size for each pixel the de-lighting does not trust, and its known texels are dotted.
+`close_holes` fills the holes no wider than about one pixel footprint, inside one UV chart
+(`stages.geometry.backproject.close_holes`): a texel of such a hole that the view reached with
+some confidence (> 0; most are dark specks of albedo the de-lighting trusts too little) keeps
+its own value, which is about as close to the truth as the known texels; the others take the
+mean of the view's known texels around them. Views as fine as the texture (below 1.5 texels
+per pixel) are unchanged.
 """
 
 from __future__ import annotations
@@ -21,6 +30,9 @@ class BackprojectParams(Params):
                        "edges")
     min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="de-lighting confidence a "
                                   "pixel needs to be used")
+    close_holes: bool = Field(True, description="views coarser than the texture: fill holes no "
+                              "wider than about one view pixel (same UV chart) with the view's "
+                              "own values there, or the mean of its known texels around them")
 
 
 @stage(
@@ -35,8 +47,8 @@ def backproject(ctx: Context[BackprojectParams]) -> None:
     import numpy as np
 
     from stages.figures import contact_sheet, save_png
+    from stages.geometry.backproject import PartialTexture, chart_labels, close_holes, texel_surface
     from stages.geometry.backproject import backproject as back_project
-    from stages.geometry.backproject import texel_surface
     from stages.geometry.raycast import RayCaster, render_gbuffer
     from stages.geometry.sampling import face_sampling_weights, visible_pixel_counts
     from stages.geometry.uvraster import rasterize_uv
@@ -50,6 +62,7 @@ def backproject(ctx: Context[BackprojectParams]) -> None:
     cameras = read_cameras(ctx.inputs["cameras"])
     delit = ctx.inputs["delit_views"]
     texels = texel_surface(mesh, rasterize_uv(mesh, size))
+    charts = chart_labels(texels)
     caster = RayCaster(mesh)
     views = index_views(delit)
     progress = ctx.progress(len(views), "views")
@@ -69,8 +82,20 @@ def backproject(ctx: Context[BackprojectParams]) -> None:
                             max_angle=math.radians(p.max_angle_deg), power=p.power,
                             erode=p.erode)
         alpha = (part.alpha > 0) & (part.texture[..., 3] >= p.min_confidence)
+        # 3. Views coarser than the texture: close the holes of a pixel's size.
+        if p.close_holes:
+            known = PartialTexture(np.where(alpha[..., None], part.texture, 0.0), alpha,
+                                   np.where(alpha, part.weight, 0.0), part.footprint)
+            # a closed texel the view reached with some confidence keeps its own value
+            usable = (part.alpha > 0) & (part.texture[..., 3] > 0)
+            trimmed = PartialTexture(part.texture, usable, part.weight, part.footprint)
+            part = close_holes(known, texels, charts, trimmed)
+            closed = int((part.alpha > 0).sum() - alpha.sum())
+            alpha = part.alpha > 0
+            ctx.log.info("%s: %.2f texels per pixel, %d texels closed", view, part.footprint,
+                         closed)
         texture = np.where(alpha[..., None], part.texture[..., :3], 0.0)
-        # 3. Face weights from confident pixels.
+        # 4. Face weights from confident pixels.
         seen = visible_pixel_counts(g.face_id, len(mesh.faces),
                                     known=confidence[..., 0] >= p.min_confidence)
         weights = face_sampling_weights(mesh.face_areas, seen).astype(np.float32)

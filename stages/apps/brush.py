@@ -12,6 +12,10 @@ training, `stages.geometry.sampling.sample_local_cameras`, rendered by
   tiled over a flat square, the normal map applied through tangent-space normal mapping;
 - `brush_from_mesh`: the complete texture of another mesh.
 
+When no candidate patch is covered and known enough, the sampler relaxes before it fails: lower
+`min_known` levels, then closer cameras (`PatchSampling.relax_known`, `.relax_distance`); the
+brush's `info` says which setting was used and what was tried.
+
 Material channels are packed as RGB = (metallic, roughness, 0) (paper 4.3) and completed by the
 same model as albedo.
 
@@ -57,8 +61,12 @@ class PatchSampling:
     distance: float = 0.25  # camera distance from the surface, unit-cube units (paper: 0.25)
     fov_range: tuple[float, float] = (0.4, 0.8)  # vertical field of view, radians (paper)
     min_known: float = 0.9  # view brushes: least known fraction of a patch's covered pixels
-    min_coverage: float = 0.5  # least fraction of a patch's pixels on the mesh
+    min_coverage: float = 0.5  # least fraction of a patch's pixels on the mesh (never relaxed)
     oversample: int = 4  # candidate cameras drawn per wanted patch before rejection
+    # When no candidate passes: the min_known levels (those below min_known) tried next on the
+    # same candidates, then the distance factors tried, each with min_known and these levels.
+    relax_known: tuple[float, ...] = (0.75, 0.5)
+    relax_distance: tuple[float, ...] = (0.7, 0.5)
 
     def __post_init__(self) -> None:
         if self.count < 1 or self.resolution < 1 or self.oversample < 1:
@@ -70,6 +78,13 @@ class PatchSampling:
             raise ValueError(
                 f"min_known and min_coverage are fractions in [0, 1], got {self.min_known}, "
                 f"{self.min_coverage}"
+            )
+        if not all(0.0 <= k <= 1.0 for k in self.relax_known) or not all(
+            0.0 < f <= 1.0 for f in self.relax_distance
+        ):
+            raise ValueError(
+                f"relax_known are fractions in [0, 1] and relax_distance factors in (0, 1], got "
+                f"{self.relax_known}, {self.relax_distance}"
             )
 
 
@@ -488,41 +503,105 @@ def _sample_brush(
     info: dict[str, Any],
 ) -> Brush:
     """Draw candidate local cameras by `weights`, render them, keep the first `count` patches
-    that are covered and known enough."""
+    that are covered and known enough.
+
+    When no candidate passes, the thresholds relax before giving up: first min_known steps
+    down through `sampling.relax_known` on the same candidates, then cameras are drawn closer
+    (`sampling.relax_distance` x distance; a smaller footprint fits a fragmented known region)
+    and tried with min_known and each lower level again. The first setting that passes any
+    patch is kept; `info` records it ("min_known", "distance") and every setting tried
+    ("attempts": min_known, distance and how many of the candidates rendered passed). Only when
+    all fail is it an error."""
     tex = _check_map(texture, "texture", 3)
     if alpha is not None:
         alpha = np.asarray(alpha, dtype=np.float32)
         if alpha.shape != tex.shape[:2]:
             raise ValueError(f"alpha must be {tex.shape[:2]} like the texture, got {alpha.shape}")
     wanted = sampling.count * sampling.oversample
-    local = sample_local_cameras(
-        mesh,
-        weights,
-        wanted,
-        rng,
-        distance_range=(sampling.distance, sampling.distance),
-        fov_range=sampling.fov_range,
-        resolution=sampling.resolution,
+    levels = [min_known, *sorted((k for k in sampling.relax_known if k < min_known), reverse=True)]
+    attempts: list[dict[str, Any]] = []
+    for factor in (1.0, *sampling.relax_distance):
+        # 1. Candidates at this distance, rendered until `count` pass the asked thresholds.
+        distance = sampling.distance * factor
+        cameras = sample_local_cameras(
+            mesh,
+            weights,
+            wanted,
+            rng,
+            distance_range=(distance, distance),
+            fov_range=sampling.fov_range,
+            resolution=sampling.resolution,
+        ).cameras
+        patches, covered, known = _render_candidates(
+            mesh, caster, cameras, tex, alpha, material, sampling, min_known
+        )
+        # 2. The first min_known level any candidate passes (relaxed levels re-render them).
+        for level in levels:
+            good = np.flatnonzero((covered >= sampling.min_coverage) & (known >= level))
+            attempts.append({"min_known": level, "distance": distance, "passed": len(good)})
+            if len(good) == 0:
+                continue
+            if level != min_known:
+                chosen = [cameras[i] for i in good[: sampling.count]]
+                patches, _, _ = _render_candidates(
+                    mesh, caster, chosen, tex, alpha, material, sampling, level
+                )
+            return _brush_of(
+                patches,
+                sampling,
+                source,
+                reference,
+                {**info, "candidates": wanted, "min_known": level, "distance": distance,
+                 "min_coverage": sampling.min_coverage, "attempts": attempts},
+            )
+    known_tried = ", ".join(f"{k:.0%}" for k in levels)
+    distances = ", ".join(f"{sampling.distance * f:.3g}" for f in (1.0, *sampling.relax_distance))
+    raise ValueError(
+        f"no sampled patch is {sampling.min_coverage:.0%} covered and known enough: tried "
+        f"min_known {known_tried} at distances {distances} ({wanted} candidates each); the "
+        f"known region is too small or too fragmented for {sampling.resolution} px patches: use "
+        "a view that sees more of the surface (a view coarser than the texture dots its known "
+        "region: keep backproject's close_holes on), smaller patches, or select faces inside "
+        "the known region"
     )
-    patches = []
+
+
+def _render_candidates(
+    mesh: Mesh,
+    caster: RayCaster,
+    cameras: Sequence[Camera],
+    tex: np.ndarray,
+    alpha: np.ndarray | None,
+    material: np.ndarray | None,
+    sampling: PatchSampling,
+    min_known: float,
+) -> tuple[list[tuple[Patches, np.ndarray]], np.ndarray, np.ndarray]:
+    """Render `cameras` in chunks of `count`, stopping once `count` patches pass min_coverage
+    and `min_known`. Returns the passing patches per chunk as (patches, indices in the chunk),
+    and the coverage and known fractions of every candidate rendered (a prefix of `cameras`)."""
+    patches, covered, known = [], [], []
     kept = 0
-    # render in chunks, stopping once enough patches passed
-    for start in range(0, wanted, sampling.count):
-        chunk = local.cameras[start : start + sampling.count]
+    for start in range(0, len(cameras), sampling.count):
+        chunk = cameras[start : start + sampling.count]
         p = render_patches(mesh, caster, chunk, tex, alpha, material)
-        covered = p.coverage.mean(axis=(1, 2))
-        known = p.known.sum(axis=(1, 2)) / np.maximum(p.coverage.sum(axis=(1, 2)), 1.0)
-        good = np.flatnonzero((covered >= sampling.min_coverage) & (known >= min_known))
+        covered.append(p.coverage.mean(axis=(1, 2)))
+        known.append(p.known.sum(axis=(1, 2)) / np.maximum(p.coverage.sum(axis=(1, 2)), 1.0))
+        good = np.flatnonzero((covered[-1] >= sampling.min_coverage) & (known[-1] >= min_known))
         patches.append((p, good))
         kept += len(good)
         if kept >= sampling.count:
             break
-    if not kept:
-        raise ValueError(
-            f"no sampled patch is {sampling.min_coverage:.0%} covered and {min_known:.0%} known "
-            f"({wanted} tried): the known region is too small for {sampling.resolution} px "
-            "patches at this distance; lower min_known or the distance"
-        )
+    return patches, np.concatenate(covered), np.concatenate(known)
+
+
+def _brush_of(
+    patches: list[tuple[Patches, np.ndarray]],
+    sampling: PatchSampling,
+    source: str,
+    reference: np.ndarray,
+    info: dict[str, Any],
+) -> Brush:
+    """The first `count` passing patches as a brush; `info` gains the sampling's notes."""
     take = {name: [] for name in ("albedo", "known", "coverage", "normals", "positions")}
     mats = []
     for p, good in patches:
@@ -538,9 +617,7 @@ def _sample_brush(
         source=source,
         info={
             **info,
-            "candidates": wanted,
             "resolution": sampling.resolution,
-            "distance": sampling.distance,
             "fov_range": list(sampling.fov_range),
             "mean_known": float(arrays["known"].sum() / max(arrays["coverage"].sum(), 1.0)),
         },
