@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.setup-stamp
 
-.PHONY: setup demo test
+.PHONY: setup demo test base-model
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml Makefile
@@ -24,3 +24,8 @@ demo: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+# Regenerate the shipped base models (stages/model/base/) from dags/pretrain.yaml: hours on a CPU.
+base-model: setup
+	$(BIN)/gloss run dags/pretrain.yaml
+	$(BIN)/python scripts/ship_base_model.py

@@ -1,14 +1,17 @@
 """Train the patch-inpainting model G_M on one mesh's patch shards (paper 3.3-3.4, appendix C).
 
-A nanoGPT-style loop: each step draws one view's batch, a colour transform shared by the batch,
-per-patch times, training masks and noise from a generator that is a function of (seed, step)
-only; the loss to the objective's target covers known pixels (masks min-pooled to the diffusion
-resolution), plus an image-space loss near t = 0. The objective (stages/model/objective.py) is
-`posterior_flow` by default (a posterior-mean prediction, then a short flow that adds detail),
-or `flow` (rectified flow) or `diffusion` (the paper's v-prediction). Checkpoints
-go to the run's scratch folder, so a killed `gloss run` resumes where it stopped and ends with
-the same weights as an uninterrupted run. Validation runs on the eval split with raw and EMA
-weights. Outputs: the EMA model, and a report (loss curves, a sample grid, metrics).
+By default it fine-tunes the shipped base model (`stages/model/base/`, made by `pretrain` over
+many generated meshes; the paper fine-tunes a pretrained backbone per mesh); `init: scratch`
+trains from random weights. A nanoGPT-style loop: each step draws one view's batch, a colour
+transform shared by the batch, per-patch times, training masks and noise from a generator that
+is a function of (seed, step) only; the loss to the objective's target covers known pixels
+(masks min-pooled to the diffusion resolution), plus an image-space loss near t = 0. The
+objective (stages/model/objective.py) is `posterior_flow` by default (a posterior-mean
+prediction, then a short flow that adds detail), or `flow` (rectified flow) or `diffusion` (the
+paper's v-prediction). Checkpoints go to the run's scratch folder, so a killed `gloss run`
+resumes where it stopped and ends with the same weights as an uninterrupted run. Validation runs
+on the eval split with raw and EMA weights. Outputs: the EMA model, and a report (loss curves, a
+sample grid, metrics). `pretrain` runs the same loop (`fit_model`) over many meshes.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ from pydantic import Field
 from pipeline import Context, ExternalPath, Params, Resources, stage
 
 
-class TrainParams(Params):
+class TrainingParams(Params):
+    """What `train` and `pretrain` share."""
+
     # optimisation (paper: AdamW 1e-4, EMA 0.999, batch 8 with attention across the batch)
     steps: int = Field(2000, ge=1, description="optimisation steps")
     batch_size: int = Field(8, ge=1, description="patches per batch, all from one view")
@@ -51,8 +56,11 @@ class TrainParams(Params):
     backbone: Literal["unet", "sd"] = Field("unet", description="small pixel UNet, or SD 2.1 "
                                             "unCLIP (extra sd, local weights)")
     sd_path: ExternalPath | None = Field(None, description="sd: local SD 2.1 unCLIP folder")
-    channels: tuple[int, ...] = Field((32, 64, 96, 128), description="unet: width per level")
-    attention_resolutions: tuple[int, ...] = Field((16, 8), description="levels with attention")
+    channels: tuple[int, ...] | None = Field(None, description="unet: width per level "
+                                             "(default: the base's; from scratch 32, 64, 96)")
+    attention_resolutions: tuple[int, ...] | None = Field(
+        None, description="level sides (at the patch size) with attention (default: the "
+        "base's levels; from scratch the coarsest)")
     attention: Literal["batch", "per_patch"] = Field("batch", description="batch "
                                                      "multi-attention, or per patch (ablation)")
     attention_group: int = Field(0, ge=0, description="patches per attention group; 0: all")
@@ -71,6 +79,15 @@ class TrainParams(Params):
     preview_steps: int = Field(5, ge=1, description="sampler steps of the sample grid")
 
 
+class TrainParams(TrainingParams):
+    init: Literal["base", "scratch"] = Field(
+        "base", description="fine-tune the shipped base model of the same geometry and "
+        "attention setting (stages/model/base/), or start from random weights")
+    base_model: ExternalPath | None = Field(None, description="a model folder to fine-tune "
+                                            "instead of the shipped base (e.g. a pretrain "
+                                            "output)")
+
+
 @stage(
     inputs={"patch_shards": "build_patches.patch_shards"},
     outputs={"model": "model/", "report": "report/"},
@@ -79,30 +96,51 @@ class TrainParams(Params):
     warm=False,
 )
 def train(ctx: Context[TrainParams]) -> None:
+    from stages.dataset.shards import PatchShards
+    from stages.model.folder import shipped_base
+
+    p = ctx.params
+    base = None
+    if p.init == "base":
+        base = p.base_model or shipped_base(p.geometry, p.attention)
+        ctx.log.info("fine-tuning %s", base)
+    fit_model(ctx, PatchShards(ctx.inputs["patch_shards"]), base)
+
+
+def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
+    """The training loop of `train` and `pretrain`: from `base` (a model folder) or from
+    scratch (None), over `shards` (`PatchShards` or `ShardSet`: anything with `batch`, `views`
+    and `patch_size`), into the run's `model` and `report` outputs."""
     import time
 
     import torch
 
-    from stages.dataset.shards import PatchShards
     from stages.model import checkpoint as ckpt
     from stages.model import training as tr
     from stages.model.augment import ColourAugment
     from stages.model.config import ModelConfig
     from stages.model.ema import EMA
-    from stages.model.folder import save_denoiser
+    from stages.model.folder import fine_tune_config, load_weights, save_denoiser
     from stages.model.masks import MaskMixture
     from stages.model.objective import make_objective
 
     p = ctx.params
     device = torch.device("cuda" if p.device == "cuda" or (
         p.device == "auto" and torch.cuda.is_available()) else "cpu")
-    shards = PatchShards(ctx.inputs["patch_shards"])
     eval_split = "eval" if shards.views("eval") else "train"
-    config = ModelConfig(backbone=p.backbone, sd_path=str(p.sd_path) if p.sd_path else None,
-                         patch_size=shards.patch_size, channels=p.channels,
-                         attention_resolutions=p.attention_resolutions, attention=p.attention,
-                         attention_group=p.attention_group, geometry=p.geometry,
-                         retrieval_heads=p.retrieval_heads)
+    runtime = {"attention": p.attention, "attention_group": p.attention_group}
+    if base is None:
+        channels = p.channels or (32, 64, 96)
+        coarsest = (shards.patch_size // 2 ** (len(channels) - 1),)
+        config = ModelConfig(backbone=p.backbone, sd_path=str(p.sd_path) if p.sd_path else None,
+                             patch_size=shards.patch_size, channels=channels,
+                             attention_resolutions=p.attention_resolutions or coarsest,
+                             geometry=p.geometry, retrieval_heads=p.retrieval_heads, **runtime)
+    else:  # the base's architecture at this patch size; a differing setting is an error
+        config = fine_tune_config(base, shards.patch_size, runtime, backbone=p.backbone,
+                                  geometry=p.geometry, channels=p.channels,
+                                  attention_resolutions=p.attention_resolutions,
+                                  retrieval_heads=p.retrieval_heads)
     settings = tr.TrainSettings(lr=p.lr, weight_decay=p.weight_decay, ema_decay=p.ema_decay,
                              grad_clip=p.grad_clip, image_loss_weight=p.image_loss_weight,
                              image_loss_max_t=p.image_loss_max_t, precision=p.precision,
@@ -115,10 +153,14 @@ def train(ctx: Context[TrainParams]) -> None:
     }[p.objective])
     image_loss = tr.make_image_loss(p.lpips_weights, device)
 
-    # 1. Model, optimizer, EMA; initial weights from the run seed without touching global RNG.
+    # 1. Model, optimizer, EMA; initial weights from the base, or from the run seed without
+    #    touching global RNG.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(ctx.seed)
-        model = tr.build_model(config).to(device)
+        model = tr.build_model(config)
+    if base is not None:
+        load_weights(model, base, objective)
+    model = model.to(device)
     optimizer = tr.make_optimizer(model, settings)
     ema = EMA(model, settings.ema_decay)
     history: dict[str, list] = {"train": [], "val": []}
@@ -161,7 +203,8 @@ def train(ctx: Context[TrainParams]) -> None:
     ema.copy_to(model)
     final = history["val"][-1]
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
-            "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split}
+            "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split,
+            "init": "scratch" if base is None else str(base)}
     save_denoiser(ctx.outputs["model"], model, objective, training=info)
     _report(ctx.outputs["report"], model, shards, eval_split, objective, settings, history,
             info, ctx.seed, p, device)

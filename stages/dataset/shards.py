@@ -20,7 +20,8 @@ downsampled (the batch's global condition). Tar entries carry a fixed time (0) a
 equal data gives byte-identical shards.
 
 `PatchShards(folder).batch(split, seed, step, size)` draws a batch from one view as a function of
-(seed, step) only, so an interrupted training resumes exactly where it stopped.
+(seed, step) only, so an interrupted training resumes exactly where it stopped. `ShardSet`
+does the same over the patch shards of many meshes (pretraining).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import io
 import json
 import os
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -189,3 +191,39 @@ class PatchShards:
                           positions=nchw(view.positions),
                           reference=torch.from_numpy(np.ascontiguousarray(
                               view.reference.transpose(2, 0, 1))))
+
+
+class ShardSet:
+    """The patch shards of several meshes as one training source, with PatchShards' interface:
+    `batch(split, seed, step, size)` picks one view uniformly among every mesh's views of the
+    split (so a batch never mixes meshes or views) as a function of (seed, step) only.
+
+    folders : mesh id -> patch_shards folder; all must share one patch size
+    """
+
+    def __init__(self, folders: Mapping[str, str | os.PathLike], cached_views: int = 4):
+        if not folders:
+            raise ValueError("ShardSet needs at least one patch_shards folder, got none")
+        self.meshes = {m: PatchShards(f, cached_views) for m, f in sorted(folders.items())}
+        sizes = {m: s.patch_size for m, s in self.meshes.items()}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"the meshes' patches differ in size ({sizes}): build every mesh's "
+                             "patches with one patch_size")
+
+    @property
+    def patch_size(self) -> int:
+        return next(iter(self.meshes.values())).patch_size
+
+    def views(self, split: str) -> list[dict]:
+        """Every mesh's views of `split`, each entry with its "mesh"."""
+        return [{**e, "mesh": m} for m, s in self.meshes.items() for e in s.views(split)]
+
+    def batch(self, split: str, seed: int, step: int, size: int):
+        views = self.views(split)
+        if not views:
+            raise ValueError(f"no {split!r} patches in any of {len(self.meshes)} meshes' shards")
+        rng = np.random.default_rng([seed, step])
+        entry = views[int(rng.integers(len(views)))]
+        picks = np.sort(rng.choice(entry["count"], size=size, replace=entry["count"] < size))
+        shards = self.meshes[entry["mesh"]]
+        return shards.patch_batch(shards.load_view(entry["shard"]), picks)

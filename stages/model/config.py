@@ -44,6 +44,7 @@ class ModelConfig:
     # heads of the geometry retrieval layer (retrieval.py), unet only; 0: none; None: 4 for the
     # unet, 0 for sd
     retrieval_heads: int | None = None
+    patch_retrieval: bool = True  # unet: whole-patch retrieval by geometry (retrieval.py)
     retrieval_dim: int = 16  # query / key width per retrieval head
     retrieval_size: int = 16  # retrieval cells per patch side (pixels pooled into cells)
     geometry_width: int = 32  # width of the retrieval layer's geometry encoder

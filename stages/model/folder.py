@@ -13,6 +13,8 @@ A folder with two files:
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from torch import nn
 
+    from stages.model.config import ModelConfig
     from stages.model.denoiser import Denoiser
     from stages.model.objective import Objective
 
@@ -60,6 +63,88 @@ def save_denoiser(
     write_json(folder / "config.json", meta)
 
 
+BASE_FOLDER = Path(__file__).resolve().parent / "base"
+"""The shipped base models (package data), one model folder per ablation setting: `base`,
+`base_no_geometry`, `base_per_patch`; each with `provenance.json` (how it was made)."""
+
+
+def shipped_base(geometry: bool = True, attention: str = "batch") -> Path:
+    """The shipped base model folder for a geometry / attention setting (the ablations have
+    their own bases, pretrained the same way)."""
+    if not geometry and attention != "batch":
+        raise ValueError(
+            "no base model is shipped for geometry off and per-patch attention together: set "
+            "init: scratch, or fine-tune one ablation at a time"
+        )
+    name = "base" + ("" if geometry else "_no_geometry") + (
+        "" if attention == "batch" else "_per_patch")
+    folder = BASE_FOLDER / name
+    if not (folder / "config.json").is_file():
+        raise FileNotFoundError(
+            f"no shipped base model {name!r} in {BASE_FOLDER}: regenerate the base models with "
+            "`make base-model`, name a model folder in base_model, or set init: scratch"
+        )
+    return folder
+
+
+def fine_tune_config(
+    folder: str | os.PathLike,
+    patch_size: int,
+    runtime: dict[str, Any],
+    **requested: Any,
+) -> ModelConfig:
+    """The config to fine-tune the model in `folder` at `patch_size`: its architecture, with
+    attention at the same levels (sides scaled with the patch size) and the runtime settings
+    (`attention`, `attention_group`) given. `requested` are the caller's architecture settings
+    (None: not set); one that differs from the base's is an error naming it."""
+    from stages.model.config import ModelConfig
+
+    folder = Path(folder)
+    base = ModelConfig.from_dict(_read_config(folder)["model"])
+    ratio = math.log2(patch_size / base.patch_size)
+    scaled = [r * patch_size / base.patch_size for r in base.attention_resolutions]
+    if ratio != round(ratio) or any(r != int(r) for r in scaled):
+        raise ValueError(
+            f"the base model {folder} was trained at {base.patch_size} px patches; "
+            f"{patch_size} px does not keep its attention levels: build patches at a power-of-2 "
+            f"multiple of {base.patch_size} px, or set init: scratch"
+        )
+    config = dataclasses.replace(base, patch_size=patch_size,
+                                 attention_resolutions=tuple(int(r) for r in scaled), **runtime)
+    for name, want in requested.items():
+        if want is None:
+            continue
+        have = getattr(config, name)
+        if name == "attention_resolutions":
+            want_levels = dataclasses.replace(config, attention_resolutions=want).attention_levels
+            differs = want_levels != config.attention_levels
+        else:
+            differs = (tuple(want) if isinstance(want, list | tuple) else want) != have
+        if differs:
+            raise ValueError(
+                f"{name} {want!r} differs from the base model's {have!r} ({folder}): leave it "
+                "unset to fine-tune the base, or set init: scratch to train another architecture"
+            )
+    return config
+
+
+def load_weights(model: nn.Module, folder: str | os.PathLike, objective: Objective) -> None:
+    """Load a model folder's weights into `model` (built from `fine_tune_config`), checking the
+    folder was trained with the same objective; fp16 weights are cast to the model's dtype."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    theirs = _read_config(folder)["objective"]["name"]
+    if theirs != objective.name:
+        raise ValueError(
+            f"{folder} was trained with objective {theirs!r}, not {objective.name!r}: train with "
+            f"objective: {theirs}, or set init: scratch"
+        )
+    weights = load_file(str(folder / "model.safetensors"))
+    _check_fit(model, weights, folder / "model.safetensors")
+    model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
+
+
 def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
     """The denoiser of a model folder, in eval mode on `device`."""
     from safetensors.torch import load_file
@@ -74,17 +159,22 @@ def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
         raise FileNotFoundError(f"{folder} has no model.safetensors: re-run the train stage")
     model = build_model(ModelConfig.from_dict(meta["model"]))
     weights = load_file(str(weights_path))
+    _check_fit(model, weights, weights_path)
+    model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
+    return model.to(device).eval()
+
+
+def _check_fit(model: nn.Module, weights: dict, path: Path) -> None:
+    """Every trainable name and shape of `model` is in `weights` and nothing else is."""
     frozen = {name for name, p in model.named_parameters() if not p.requires_grad}
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items() if k not in frozen}
     stored = {k: tuple(v.shape) for k, v in weights.items()}
     stray = sorted(k for k in expected.keys() | stored.keys() if expected.get(k) != stored.get(k))
     if stray:
         raise ValueError(
-            f"{weights_path} does not fit its config.json ({len(stray)} names or shapes differ, "
+            f"{path} does not fit its config.json ({len(stray)} names or shapes differ, "
             f"e.g. {stray[0]!r}): the folder mixes two models; re-run the train stage"
         )
-    model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
-    return model.to(device).eval()
 
 
 def load_objective(folder: str | os.PathLike) -> Objective:

@@ -4,9 +4,10 @@ Input per patch (channels, in order): noisy albedo z_t (3) | masked albedo (3) |
 normals (3) | positions x `position_scale` (3); the geometry groups are left out when
 `config.geometry` is False. A sinusoidal timestep embedding plus a global embedding of the
 reference view (a small learned conv encoder standing in for the unCLIP image embedding) is added
-inside every residual block. With `config.retrieval_heads` the geometry retrieval layer
-(`retrieval.GeometryRetrieval`: colours of the batch's kept pixels read out by geometry) adds its
-estimates to the input. Output: the objective's target (3 channels: v or x0). Attention
+inside every residual block. The geometry retrieval layers (`retrieval.CellRetrieval` with
+`config.retrieval_heads`, `retrieval.PatchRetrieval` with `config.patch_retrieval`: colours of
+the batch's kept pixels read out by geometry, per cell and per whole patch) add their estimates
+to the input. Output: the objective's target (3 channels: v or x0). Attention
 (`attention.BatchMultiAttention`) sits at the levels listed in `config.attention_levels`, and in
 the middle block when the coarsest level is one of them. Diffusion runs directly on pixels:
 `encode` and `decode` are the identity.
@@ -24,7 +25,7 @@ from stages.model.attention import BatchMultiAttention
 from stages.model.batch import Conditions
 from stages.model.config import ModelConfig
 from stages.model.denoiser import EncodedConditions
-from stages.model.retrieval import GeometryRetrieval
+from stages.model.retrieval import CellRetrieval, PatchRetrieval
 
 
 def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
@@ -120,9 +121,10 @@ class PatchUNet(nn.Module):
             raise ValueError(f"PatchUNet needs backbone 'unet', got {config.backbone!r}")
         self.config = config
         ch, e = config.channels, config.embed_dim
-        self.retrieval = GeometryRetrieval(config) if config.retrieval_heads else None
+        self.retrieval = CellRetrieval(config) if config.retrieval_heads else None
+        self.patch_retrieval = PatchRetrieval(config) if config.patch_retrieval else None
         in_channels = self.latent_channels + sum(c for _, c in config.condition_channels)
-        in_channels += self.retrieval.out_channels if self.retrieval is not None else 0
+        in_channels += sum(r.out_channels for r in (self.retrieval, self.patch_retrieval) if r)
         attn = set(config.attention_levels)
         last = config.levels - 1
 
@@ -195,8 +197,8 @@ class PatchUNet(nn.Module):
         emb = self.time_mlp(timestep_embedding(t, self.config.embed_dim))
         emb = emb + self.reference_encoder(conditions.reference[None])
         features = conditions.channels
-        if self.retrieval is not None:
-            features = torch.cat([features, self.retrieval(features)], dim=1)
+        retrieved = [r(features) for r in (self.retrieval, self.patch_retrieval) if r]
+        features = torch.cat([features, *retrieved], dim=1)
         x = self.conv_in(torch.cat([z_t, features], dim=1))
         skips = []
         for i, stage in enumerate(self.down):

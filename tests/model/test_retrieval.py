@@ -6,7 +6,8 @@ from __future__ import annotations
 import torch
 
 from stages.model.batch import make_conditions
-from stages.model.retrieval import GeometryRetrieval
+from stages.model.retrieval import CellRetrieval as GeometryRetrieval
+from stages.model.retrieval import PatchRetrieval
 from stages.model.unet import PatchUNet
 from tests.model.synthetic import synthetic_batch, tiny_config
 
@@ -69,3 +70,52 @@ def test_without_geometry_every_head_returns_the_mean_kept_colour():
     colour = channels[:, :3].permute(0, 2, 3, 1)[cells[:, 0]].mean(0)
     torch.testing.assert_close(out[:, :3].mean((2, 3)), colour.expand(2, 3), atol=1e-5, rtol=0)
     assert float(out[:, :12].detach().std((0, 2, 3)).max()) < 1e-5
+
+
+def _turned(batch, index: int, turns: int):
+    """Patch `index` of the batch turned by quarter turns, as (albedo, known, normals)."""
+    n = torch.rot90(batch.normals[index], turns, dims=(1, 2))
+    for _ in range(turns):
+        n = torch.stack([-n[1], n[0], n[2]])
+    return (torch.rot90(batch.albedo[index], turns, dims=(1, 2)),
+            torch.rot90(batch.known[index], turns, dims=(1, 2)), n)
+
+
+def test_patch_retrieval_finds_a_turned_copy_of_a_hidden_patch():
+    torch.manual_seed(0)
+    layer = PatchRetrieval(tiny_config())
+    with torch.no_grad():
+        layer.log_scale.fill_(14.0)  # sharp: the nearest candidate takes the weight
+    batch = synthetic_batch(3, 16, seed=4)
+    full = batch.__class__(**{**batch.__dict__, "known": batch.coverage})
+    albedo, known, normals = _turned(full, 0, 1)
+    fields = {k: getattr(full, k).clone() for k in ("albedo", "known", "coverage", "normals",
+                                                     "positions")}
+    fields["albedo"][1], fields["known"][1], fields["normals"][1] = albedo, known, normals
+    fields["coverage"][1] = known
+    copy = full.__class__(**fields, reference=full.reference)
+    keep = copy.known.clone()
+    keep[0] = 0  # patch 0 is hidden; patch 1 is patch 0 turned a quarter
+    out = layer(_channels(copy, keep)).detach()
+    assert out.shape == (3, 4, 16, 16)
+    seen = copy.coverage[0, 0] > 0
+    truth = 2 * copy.albedo[0] - 1
+    assert float((out[0, :3] - truth)[:, seen].abs().max()) < 1e-3
+    assert float(out[0, 3][seen].min()) > 0.99
+
+
+def test_patch_retrieval_ablations():
+    batch = synthetic_batch(3, 16)
+    torch.manual_seed(0)
+    alone = PatchRetrieval(tiny_config(attention="per_patch"))
+    assert float(alone(_channels(batch, batch.known)).detach().abs().max()) == 0.0
+    blind = PatchRetrieval(tiny_config(geometry=False))
+    channels = _channels(batch, batch.known, geometry=False)
+    out = blind(torch.cat([channels, torch.zeros_like(channels[:, :3])], 1)).detach()
+    # without geometry every other patch and turn weighs the same: patch 0 gets the others'
+    # kept colour averaged over turns
+    values = torch.stack([torch.rot90(channels[1:, :3] * channels[1:, 3:4], r, dims=(2, 3))
+                          for r in range(4)])
+    kept = torch.stack([torch.rot90(channels[1:, 3:4], r, dims=(2, 3)) for r in range(4)])
+    expected = values.sum((0, 1)) / kept.sum((0, 1)).clamp(min=1e-6)
+    torch.testing.assert_close(out[0, :3], expected, atol=1e-5, rtol=0)

@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 
+from stages.model.augment import ColourAugment
 from stages.model.batch import PatchBatch
 from stages.model.checkpoint import (
     latest_checkpoint,
@@ -15,7 +16,6 @@ from stages.model.checkpoint import (
     save_checkpoint,
 )
 from stages.model.ema import EMA
-from stages.model.augment import ColourAugment
 from stages.model.objective import OBJECTIVES, make_objective
 from stages.model.training import (
     TrainSettings,
