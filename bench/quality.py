@@ -1,15 +1,19 @@
-"""The quality benchmark: run dags/benchmark.yaml and print each method's metrics per mesh and
-averaged over meshes (ablations exist for the urchin only, so they average over it alone).
+"""The quality benchmark: run dags/benchmark.yaml and print each method's metrics per mesh, their
+means over meshes, and the verdict on the claim (gloss best on swd, ssim_unseen and psnr_unseen).
 
-    python bench/quality.py [--store artifacts] [--jobs 2] [--figure PATH]
+    python bench/quality.py [--quick] [--store artifacts] [--jobs 2] [--figure PATH]
 
-A re-run restores what is cached, so the table can be printed again in seconds. It also writes
-one picture of every mesh's methods seen from the side opposite its test view (each evaluate
-report's figure side by side; default <store>/views/benchmark/opposite_sides.png). The last line is
-one JSON object mapping each method (gloss, gloss_no_geometry, gloss_per_patch_attention, telea,
-fsr, nearest, mean_colour, geometry_nn) to its mean swd, ssim_unseen and psnr_unseen. The
-baselines are stages.baselines.registry's: UV-space Telea, FSR and nearest known texel, the mean
-known colour, and geometry_nn (each unseen patch copies the known patch of nearest geometry).
+`--quick` runs dags/quick.yaml instead (two meshes, short fine-tunes, about 15 minutes): for
+iterating on levers. A re-run restores what is cached, so the tables print again in seconds. It
+also writes one picture of every mesh's methods seen from the side opposite its test view (each
+evaluate report's figure side by side; default <store>/views/<dag>/opposite_sides.png).
+
+Methods: gloss and its two ablations (gloss_no_geometry, gloss_per_patch_attention, on the
+meshes the DAG runs them for), and the baselines of stages.baselines.registry: UV-space Telea,
+FSR and nearest known texel, the mean known colour, and geometry_nn (each unseen patch copies the
+known patch of nearest geometry). An ablation is compared with gloss on its own meshes. The last
+line is one JSON object mapping each method to its mean swd, ssim_unseen and psnr_unseen (and
+how many meshes it ran on).
 """
 
 from __future__ import annotations
@@ -24,52 +28,87 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest",
            "mean_colour", "geometry_nn")
+ABLATIONS = ("gloss_no_geometry", "gloss_per_patch_attention")
+UV_BASELINES = ("telea", "fsr", "nearest")
 KEYS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite")
+CLAIM = {"swd": -1, "ssim_unseen": 1, "psnr_unseen": 1}  # metric: +1 higher is better, -1 lower
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    from pipeline.dag import load_dag
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", default=os.environ.get("GLOSS_STORE", str(REPO / "artifacts")))
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--dag", default=str(REPO / "dags" / "benchmark.yaml"))
+    ap.add_argument("--quick", action="store_true", help="run dags/quick.yaml (two meshes)")
+    ap.add_argument("--dag", help="another benchmark DAG (default dags/benchmark.yaml)")
     ap.add_argument("--figure", help="where to write the opposite-side picture")
     args = ap.parse_args()
+    dag = Path(args.dag or REPO / "dags" / ("quick.yaml" if args.quick else "benchmark.yaml"))
+    name = load_dag(dag).name
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", args.dag, "--store",
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(dag), "--store",
                            args.store, "--jobs", str(args.jobs), "--display", "plain"],
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     seconds = time.perf_counter() - start
-    per_mesh: dict[str, dict] = {}
-    for path in sorted((Path(args.store) / "views" / "benchmark").glob("*/evaluate/metrics.json")):
-        per_mesh[path.parts[-3]] = json.loads(path.read_text())["methods"]
+    views = Path(args.store) / "views" / name
+    per_mesh = {p.parts[-3]: json.loads(p.read_text())["methods"]
+                for p in sorted(views.glob("*/evaluate/metrics.json"))}
     if not per_mesh:
         raise SystemExit("no evaluate results: see the run's failures above")
-    print(f"\nbenchmark run: {seconds:.0f} s (exit {proc.returncode}), meshes: "
+    print(f"\n{name} run: {seconds:.0f} s (exit {proc.returncode}), meshes: "
           f"{', '.join(per_mesh)}\n")
-    header = f"{'mesh':<10} {'method':<27}" + "".join(f"{k:>14}" for k in KEYS)
-    print(header)
+    print(f"{'mesh':<10} {'method':<27}" + "".join(f"{k:>14}" for k in KEYS))
     for mesh, methods in per_mesh.items():
         for method in METHODS:
             if method in methods:
                 values = "".join(f"{_fmt(methods[method].get(k)):>14}" for k in KEYS)
                 print(f"{mesh:<10} {method:<27}{values}")
-    figure = _opposite_sides(Path(args.store) / "views" / "benchmark",
-                             Path(args.figure) if args.figure else None)
-    print(f"\nopposite-side renders of every mesh: {figure}")
+    figure = _opposite_sides(views, Path(args.figure) if args.figure else None)
+    print(f"\nopposite-side renders of every mesh: {figure}\n")
     summary = {}
-    print()
     for method in METHODS:
         rows = [m[method] for m in per_mesh.values() if method in m]
-        if not rows:
-            continue
-        summary[method] = {k: _mean([r.get(k) for r in rows]) for k in
-                           ("swd", "ssim_unseen", "psnr_unseen")}
-        summary[method]["meshes"] = len(rows)
-        print(f"{'mean':<10} {method:<27}" + "".join(
-            f"{_fmt(_mean([r.get(k) for r in rows])):>14}" for k in KEYS))
-    print(json.dumps(summary))
+        if rows:
+            summary[method] = {k: _mean([r.get(k) for r in rows]) for k in KEYS}
+            summary[method]["meshes"] = len(rows)
+            print(f"{'mean':<10} {method:<27}" + "".join(
+                f"{_fmt(summary[method][k]):>14}" for k in KEYS))
+    print()
+    for line in verdict(per_mesh, summary):
+        print(line)
+    print(json.dumps({m: {k: s[k] for k in (*CLAIM, "meshes")} for m, s in summary.items()}))
+
+
+def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
+    """The claim, checked: lines saying which targets hold and by how much."""
+    lines = []
+    baselines = [m for m in summary if m not in ("gloss", *ABLATIONS)]
+    for key, sign in CLAIM.items():
+        best = max(baselines, key=lambda m: sign * summary[m][key])
+        ours, theirs = summary["gloss"][key], summary[best][key]
+        won = sign * (ours - theirs) > 0
+        lines.append(f"{key}: gloss {ours:.4f} vs best baseline {best} {theirs:.4f}: "
+                     f"{'gloss best' if won else 'gloss not best'} ({ours - theirs:+.4f})")
+    best = max(baselines, key=lambda m: summary[m]["psnr_unseen"])
+    margin = summary["gloss"]["psnr_unseen"] - summary[best]["psnr_unseen"]
+    lines.append(f"psnr_unseen margin over the best baseline ({best}): {margin:+.2f} dB "
+                 f"(target +1.00)")
+    level = sum(m["gloss"]["ssim_unseen"] >= max(m[b]["ssim_unseen"] for b in UV_BASELINES)
+                for m in per_mesh.values())
+    lines.append(f"ssim_unseen not below the best UV-space baseline on {level} of "
+                 f"{len(per_mesh)} meshes (target: 3 of 4)")
+    for ablation in ABLATIONS:
+        for mesh, m in per_mesh.items():
+            if ablation in m:
+                worse = [k for k in ("psnr_unseen", "swd")
+                         if CLAIM[k] * (m[ablation][k] - m["gloss"][k]) < 0]
+                lines.append(f"{ablation} on {mesh}: worse than gloss on "
+                             f"{', '.join(worse) or 'neither'} of psnr_unseen, swd")
+    return lines
 
 
 def _opposite_sides(views: Path, path: Path | None) -> Path:
@@ -84,7 +123,7 @@ def _opposite_sides(views: Path, path: Path | None) -> Path:
 
 
 def _mean(values):
-    xs = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    xs = [v for v in values if isinstance(v, int | float) and math.isfinite(v)]
     return round(sum(xs) / len(xs), 5) if xs else None
 
 

@@ -16,7 +16,8 @@ from pipeline import Context, Params, stage
 
 
 class BuildPatchesParams(Params):
-    patch_size: int = Field(64, ge=16, le=512, description="patch side in pixels (paper: 256)")
+    patch_size: int = Field(32, ge=16, le=512, description="patch side in pixels (paper: 256; "
+                            "the shipped base model: 32)")
     patches_per_view: int = Field(64, ge=1, description="patches kept per view")
     distance: tuple[float, float] = Field((0.15, 0.35), description="camera distance along the "
                                           "normal, unit-cube units (low, high)")

@@ -7,6 +7,10 @@ targets and references through the trained model with synchronised diffusion, pr
 back-projected into still-empty texels, seams dilated and holes filled. The model may come from
 another mesh (transfer: wire `model` to `{from: train.model, mesh: other}`).
 
+`method: geometry_nn` completes without a model instead: every unseen patch copies the known
+patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
+name), for the meshes where it does better; the `model` input is then not needed.
+
 Outputs: `texture` (albedo.png, alpha.png, coverage.json: texel fractions by known / model /
 dilation / hole fill / empty) and `preview` (partial vs completed texture, texel sources, and
 renders before and after).
@@ -14,12 +18,16 @@ renders before and after).
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
-from pipeline import Context, ExternalPath, Params, Resources, stage
+from pipeline import Context, ExternalPath, Input, Params, Resources, stage
 
 
 class CompleteParams(Params):
+    method: Literal["gloss", "geometry_nn"] = Field(
+        "gloss", description="the trained model, or the nearest-geometry patch copy (no model)")
     view: int = Field(0, ge=0, description="index of the view in the split's test list")
     texture_size: int | None = Field(
         None, ge=16, description="output texture side in texels (default: the partial's)"
@@ -46,6 +54,9 @@ class CompleteParams(Params):
     camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
     camera_distance: float = Field(0.25, gt=0.0, description="local camera distance (paper)")
     dilation: int = Field(2, ge=0, description="texel rings of final seam dilation")
+    colour_correction: Literal["none", "reinhard", "polynomial"] = Field(
+        "none", description="correct predicted colours per batch against its known colours "
+        "(polynomial needs anchor_known false)")
     vgg_weights: ExternalPath | None = Field(
         None, description="VGG16 safetensors for NNFM on VGG features (default: normal stats)"
     )
@@ -55,7 +66,7 @@ class CompleteParams(Params):
 @stage(
     inputs={
         "mesh": "prepare_mesh.mesh",
-        "model": "train.model",
+        "model": Input("train.model", optional=True),
         "partial_textures": "backproject.partial_textures",
         "split": "sample_cameras.split",
         "cameras": "sample_cameras.cameras",
@@ -104,9 +115,15 @@ def complete(ctx: Context[CompleteParams]) -> None:
     size = p.texture_size or partial.texture.shape[0]
     texture, alpha = resample_partial(partial.texture, partial.alpha, size)
     ctx.log.info("view %s: %.1f%% of %d^2 texels known", view_id, 100 * alpha.mean(), size)
+    if p.method == "geometry_nn":
+        _geometry_nn(ctx, mesh, caster, texture, alpha, view_id)
+        return
 
     # 2. The model (kept loaded across meshes) and the settings.
     folder = ctx.inputs["model"]
+    if folder is None:
+        raise ValueError("method 'gloss' needs the model input: wire model to a train "
+                         "instance, or use method: geometry_nn")
     model = ctx.warm(f"denoiser:{folder}:{p.device}", lambda: load_denoiser(folder, p.device))
     objective = load_objective(folder)
     patch = p.patch_size or model.config.patch_size
@@ -120,6 +137,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
         batch_references=p.batch_references,
         min_overlap=p.min_overlap,
         dilation=p.dilation,
+        colour_correction=p.colour_correction,
     )
 
     # 3. The brush: patches over the view's known region, the view itself as global reference.
@@ -174,3 +192,26 @@ def complete(ctx: Context[CompleteParams]) -> None:
         mesh, caster, texture, result.texture, result.source, np.random.default_rng(ctx.seed)
     )
     save_png(ctx.outputs["preview"], preview)
+
+
+def _geometry_nn(ctx, mesh, caster, texture, alpha, view_id) -> None:
+    """The completion by nearest-geometry patch copy, with the same outputs."""
+    import numpy as np
+
+    from stages.apps.artifacts import TextureArtifact, write_texture_folder
+    from stages.apps.complete import KNOWN, MODEL, coverage_report
+    from stages.apps.previews import completion_preview
+    from stages.baselines.geometry_nn import geometry_nn_fill
+    from stages.baselines.surface import surface_data
+    from stages.figures import save_png
+
+    surface = surface_data(mesh, texture.shape[0])
+    known = alpha > 0
+    filled = geometry_nn_fill(texture, known, surface, rng=ctx.rng, caster=caster)
+    source = np.where(known, KNOWN, MODEL).astype(np.uint8)
+    coverage = {**coverage_report(source, surface.mapped), "view": view_id,
+                "method": "geometry_nn"}
+    write_texture_folder(ctx.outputs["texture"], TextureArtifact(
+        filled, np.ones_like(alpha, dtype=np.float32), coverage))
+    save_png(ctx.outputs["preview"], completion_preview(
+        mesh, caster, texture, filled, source, np.random.default_rng(ctx.seed)))

@@ -50,6 +50,9 @@ class FillParams(Params):
     camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
     camera_distance: float = Field(0.25, gt=0.0, description="local camera distance (paper)")
     dilation: int = Field(2, ge=0, description="texel rings of dilation inside the selection")
+    colour_correction: Literal["none", "reinhard", "polynomial"] = Field(
+        "none", description="correct predicted colours per batch against its known colours "
+        "(polynomial needs anchor_known false)")
     vgg_weights: ExternalPath | None = Field(
         None, description="VGG16 safetensors for NNFM on VGG features (default: normal stats)"
     )
@@ -145,6 +148,7 @@ def fill(ctx: Context[FillParams]) -> None:
         batch_references=p.batch_references,
         blend_margin=p.blend_margin,
         dilation=p.dilation,
+        colour_correction=p.colour_correction,
     )
     plan = plan_fill(mesh, caster, texels, selection, ctx.rng, settings)
     ctx.log.info("%d cameras, %d batches", len(plan.cameras.cameras), len(plan.batches))

@@ -69,11 +69,19 @@ class CompletionSettings:
     diffusion: DiffusionSettings = field(default_factory=DiffusionSettings)  # sampling
     batch_targets: int = 8  # target patches per batch (paper: 8)
     batch_references: int = 8  # reference patches per batch (paper: 8)
+    colour_correction: str = "none"  # of predictions: "none", "reinhard", "polynomial"
     min_overlap: float = 0.2  # least overlap of a camera with completed texture (paper: 20%)
     min_new_fraction: float = 0.05  # a camera must add this fraction of its texels
     dilation: int = 2  # texel rings of seam dilation at the end
 
     def __post_init__(self) -> None:
+        from stages.apps.colour import COLOUR_CORRECTIONS
+
+        if self.colour_correction not in COLOUR_CORRECTIONS:
+            raise ValueError(
+                f"colour_correction must be one of {COLOUR_CORRECTIONS}, got "
+                f"{self.colour_correction!r}"
+            )
         if self.batch_targets < 1 or self.batch_references < 1:
             raise ValueError(
                 f"batch_targets and batch_references must be >= 1, got {self.batch_targets}, "
@@ -242,6 +250,7 @@ def complete_texture(
             settings.diffusion,
             generator,
             device,
+            settings.colour_correction,
         )
         start = time.perf_counter()
         # back-projection into still-empty texels only

@@ -4,8 +4,11 @@ the predictions back into texels.
 Per batch (paper 4.1-4.2): render the targets from the texture as completed so far (its known
 texels are the targets' given pixels), choose references from the brush for these targets, run
 targets and references through the model in one batch with synchronised diffusion, keep the
-targets' predictions and fuse them into texels by back-projection weight. What to do with the
-fused texels (write into empty ones, blend) is the caller's.
+targets' predictions, optionally correct their colours against the batch's known colours
+(`stages.apps.colour`: Reinhard statistics of the predicted pixels matched to the references'
+and targets' known pixels; or a polynomial map fitted on the targets' kept pixels, predicted vs
+given, which needs the kept pixels unanchored), and fuse them into texels by back-projection
+weight. What to do with the fused texels (write into empty ones, blend) is the caller's.
 """
 
 from __future__ import annotations
@@ -117,6 +120,7 @@ def inpaint_batch(
     settings: DiffusionSettings,
     generator: torch.Generator,
     device: str = "cpu",
+    colour_correction: str = "none",
 ) -> BatchOutput:
     """Inpaint the patches of `cameras` and fuse the predictions into texels.
 
@@ -126,6 +130,7 @@ def inpaint_batch(
     pool                 : the brush's references (`reference_pool`)
     references           : references per batch (at most the brush's size)
     device               : torch device of `model`
+    colour_correction    : "none", "reinhard" or "polynomial" (see the module docstring)
     """
     import torch
 
@@ -168,6 +173,8 @@ def inpaint_batch(
         model, conditions, objective, generator, is_target, settings, fusion
     )
     images = albedo.permute(0, 2, 3, 1).cpu().numpy().astype(np.float32)
+    images = _correct(colour_correction, images, targets, batch, len(cameras),
+                      settings.anchor_known)
     seconds["diffusion"] = time.perf_counter() - start - fusion.seconds
     seconds["sync"] = fusion.seconds
     # 4. Predictions back into texels.
@@ -175,3 +182,32 @@ def inpaint_batch(
     values = fuse_patches(images, projections)
     seconds["backprojection"] = time.perf_counter() - start
     return BatchOutput(targets, images, values, chosen, seconds)
+
+
+def _correct(method: str, images: np.ndarray, targets: Patches, batch, n: int,
+             anchored: bool) -> np.ndarray:
+    """The targets' predictions with colour correction applied to their predicted pixels."""
+    from stages.apps.colour import correct_colours
+
+    if method == "none":
+        return images
+    kept = targets.known > 0
+    predicted = (targets.coverage > 0) & ~kept
+    if not predicted.any():
+        return images
+    if method == "polynomial":
+        if anchored:
+            raise ValueError(
+                "colour_correction 'polynomial' fits predicted to given colours on the kept "
+                "pixels, which anchor_known pins to the given ones: set anchor_known false, or "
+                "use 'reinhard'"
+            )
+        if not kept.any():
+            return images
+        corrected = correct_colours(method, images, pred_pairs=images[kept],
+                                    target_pairs=targets.albedo[kept])
+    else:
+        known = batch.albedo.permute(0, 2, 3, 1).cpu().numpy()
+        corrected = correct_colours(method, images, source_mask=predicted, reference=known,
+                                    reference_mask=batch.known[:, 0].cpu().numpy() > 0)
+    return np.where(predicted[..., None], corrected, images).astype(np.float32)

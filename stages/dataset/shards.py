@@ -29,7 +29,6 @@ from __future__ import annotations
 import io
 import json
 import os
-from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,7 +96,9 @@ def write_index(folder: str | os.PathLike, splits: dict[str, list[dict]], patch_
 
 @dataclass(frozen=True)
 class ViewPatches:
-    """All patches of one view in memory, float32 (N, H, W, C) / (N, H, W)."""
+    """All patches of one view in memory, in their stored dtypes (float16 / uint8) to keep a
+    whole dataset in memory; `PatchShards.patch_batch` converts the patches it picks to float32.
+    (N, H, W, C) / (N, H, W)."""
 
     albedo: np.ndarray
     known: np.ndarray
@@ -109,9 +110,10 @@ class ViewPatches:
 
 
 class PatchShards:
-    """Random access to a patch_shards folder, a few views cached in memory."""
+    """Random access to a patch_shards folder; every view read stays in memory (about 20 KB per
+    32 px patch), so a training run reads each shard once."""
 
-    def __init__(self, folder: str | os.PathLike, cached_views: int = 8):
+    def __init__(self, folder: str | os.PathLike):
         self.folder = Path(folder)
         index_path = self.folder / "index.json"
         if not index_path.is_file():
@@ -122,8 +124,7 @@ class PatchShards:
             raise ValueError(f"{index_path} is {self.index.get('format')} v"
                              f"{self.index.get('version')}, expected {FORMAT} v{VERSION}: "
                              "re-run build_patches")
-        self._cache: OrderedDict[str, ViewPatches] = OrderedDict()
-        self._cached_views = cached_views
+        self._cache: dict[str, ViewPatches] = {}
 
     @property
     def patch_size(self) -> int:
@@ -135,7 +136,6 @@ class PatchShards:
 
     def load_view(self, shard: str) -> ViewPatches:
         if shard in self._cache:
-            self._cache.move_to_end(shard)
             return self._cache[shard]
         import webdataset as wds
 
@@ -151,11 +151,9 @@ class PatchShards:
             metas.append(sample["meta.json"])
         if reference is None or not metas:
             raise ValueError(f"shard {shard} has no reference or no patches: rebuild it")
-        view = ViewPatches(**{k: np.stack(v).astype(np.float32) for k, v in rows.items()},
-                           reference=reference, metas=metas)
+        view = ViewPatches(**{k: np.stack(v) for k, v in rows.items()}, reference=reference,
+                           metas=metas)
         self._cache[shard] = view
-        if len(self._cache) > self._cached_views:
-            self._cache.popitem(last=False)
         return view
 
     def choose(self, split: str, seed: int, step: int, size: int) -> tuple[str, np.ndarray]:
@@ -182,7 +180,7 @@ class PatchShards:
         from stages.model.batch import PatchBatch
 
         def nchw(a: np.ndarray) -> torch.Tensor:
-            a = a[picks]
+            a = a[picks].astype(np.float32)
             a = a[:, None] if a.ndim == 3 else a.transpose(0, 3, 1, 2)
             return torch.from_numpy(np.ascontiguousarray(a))
 
@@ -201,10 +199,10 @@ class ShardSet:
     folders : mesh id -> patch_shards folder; all must share one patch size
     """
 
-    def __init__(self, folders: Mapping[str, str | os.PathLike], cached_views: int = 4):
+    def __init__(self, folders: Mapping[str, str | os.PathLike]):
         if not folders:
             raise ValueError("ShardSet needs at least one patch_shards folder, got none")
-        self.meshes = {m: PatchShards(f, cached_views) for m, f in sorted(folders.items())}
+        self.meshes = {m: PatchShards(f) for m, f in sorted(folders.items())}
         sizes = {m: s.patch_size for m, s in self.meshes.items()}
         if len(set(sizes.values())) > 1:
             raise ValueError(f"the meshes' patches differ in size ({sizes}): build every mesh's "

@@ -35,8 +35,9 @@ stages:
   backproject: {}
   build_patches: {params: {patch_size: 16, patches_per_view: 8, min_known: 0.1}}
   train:
-    params: {steps: STEPS, batch_size: 4, channels: [8, 16], attention_resolutions: [8],
-             checkpoint_every: 25, eval_every: 100, eval_batches: 1, preview_steps: 2}
+    params: {steps: STEPS, batch_size: 4, init: scratch, channels: [8, 16],
+             attention_resolutions: [8], checkpoint_every: 25, eval_every: 100,
+             eval_batches: 1, preview_steps: 2}
 """
 
 
