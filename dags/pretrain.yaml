@@ -29,6 +29,6 @@ stages:
   backproject: {}
   build_patches: {params: {patch_size: 32, patches_per_view: 48}}
   pretrain:
-    params: &pretrain {steps: 6000, lr: 0.001, eval_every: 500, checkpoint_every: 250}
+    params: &pretrain {steps: 4000, lr: 0.001, eval_every: 500, checkpoint_every: 250}
   pretrain_no_geometry: {stage: pretrain, params: {<<: *pretrain, geometry: false}}
   pretrain_per_patch: {stage: pretrain, params: {<<: *pretrain, attention: per_patch}}

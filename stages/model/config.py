@@ -46,7 +46,7 @@ class ModelConfig:
     retrieval_heads: int | None = None
     patch_retrieval: bool = True  # unet: whole-patch retrieval by geometry (retrieval.py)
     retrieval_dim: int = 16  # query / key width per retrieval head
-    retrieval_size: int = 16  # retrieval cells per patch side (pixels pooled into cells)
+    retrieval_size: int = 8  # retrieval cells per patch side (pixels pooled into cells)
     geometry_width: int = 32  # width of the retrieval layer's geometry encoder
     embed_dim: int = 128  # width of the timestep + global (reference view) embedding
     reference_size: int = 64  # side the reference view is resized to before its encoder

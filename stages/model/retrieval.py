@@ -79,7 +79,8 @@ class CellRetrieval(nn.Module):
         s = min(self.size, h, w)
         # 1. Geometry embedding per cell (constant without geometry).
         if self.encoder is not None:
-            embedding = F.adaptive_avg_pool2d(self.encoder(channels[:, 4:10]), s)
+            geometry = F.adaptive_avg_pool2d(channels[:, 4:10], min(2 * s, h))
+            embedding = F.adaptive_avg_pool2d(self.encoder(geometry), s)
         else:
             embedding = channels.new_zeros((b, self.width, s, s))
         # 2. Cells: mean kept colour, and which cells are fully kept (the keys).

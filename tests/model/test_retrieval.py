@@ -65,9 +65,10 @@ def test_without_geometry_every_head_returns_the_mean_kept_colour():
     full = batch.__class__(**{**batch.__dict__, "known": batch.coverage})
     channels = _channels(full, full.coverage, geometry=False)
     out = layer(channels)
-    # the mean over fully kept cells, the same for every cell and head
-    cells = torch.nn.functional.adaptive_avg_pool2d(channels[:, 3:4], 16) >= 0.999
-    colour = channels[:, :3].permute(0, 2, 3, 1)[cells[:, 0]].mean(0)
+    # the mean colour of the fully kept cells, the same for every cell and head
+    pool = torch.nn.functional.adaptive_avg_pool2d
+    cells = pool(channels[:, 3:4], layer.size) >= 0.999
+    colour = pool(channels[:, :3], layer.size).permute(0, 2, 3, 1)[cells[:, 0]].mean(0)
     torch.testing.assert_close(out[:, :3].mean((2, 3)), colour.expand(2, 3), atol=1e-5, rtol=0)
     assert float(out[:, :12].detach().std((0, 2, 3)).max()) < 1e-5
 
