@@ -2,7 +2,7 @@
 
 Prints, for the default ModelConfig: seconds per training step and peak memory at batch 8 on
 64^2 and 32^2 patches, the cost of one batch multi-attention layer (forward + backward) versus
-batch size, the DDIM inference time of a 16-patch batch, and the validation loss after
+batch size, the inference time of a 16-patch batch (20 sampler steps), and the validation loss after
 `--val-steps` training steps. The last line is one JSON object with at least
 `cpu_s_per_step_b8_64`, `cpu_s_per_step_b8_32`, `peak_mb_b8_64` and `val_loss_at_500`.
 
@@ -173,7 +173,7 @@ def val_loss_after(
     device: str = "cpu",
 ) -> dict[str, float]:
     """Train a fresh model for `steps` steps on batches from `source`, then the validation
-    v-loss of the raw and EMA weights on `eval_batches` (also at step 0, for scale)."""
+    target loss of the raw and EMA weights on `eval_batches` (also at step 0, for scale)."""
     torch.manual_seed(seed)
     model = build_model(config).to(device)
     optimizer, ema = make_optimizer(model, settings), EMA(model, settings.ema_decay)
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     val = val_loss_after(args.val_steps, smoke_source, eval_batches,
                          ModelConfig(patch_size=size), TrainSettings(), device=device)
     print(
-        f"val v-loss after {args.val_steps} steps (batch 8, {size}^2, smoke patches): "
+        f"val target loss after {args.val_steps} steps (batch 8, {size}^2, smoke patches): "
         f"raw {val['raw']:.4f}, EMA {val['ema']:.4f} (step 0: {val['initial']:.4f}; "
         f"{val['train_s']:.0f} s of training)"
     )

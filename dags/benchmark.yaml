@@ -1,8 +1,9 @@
-# The quality benchmark (bench/quality.py runs it and prints the table): three procedural meshes
-# with strong geometric self-similarity and the bundled fish, each trained for a few thousand
-# CPU steps and completed from one test view, evaluated against UV-space baselines; the two model
-# ablations (no geometry conditioning, per-patch attention) on the urchin. About an hour on 2
-# CPU cores.
+# The quality benchmark (bench/quality.py runs it and prints the tables and the verdict): three
+# procedural meshes with strong geometric self-similarity and the bundled fish, each a
+# 1000-step fine-tune of the shipped base model, completed from one test view and evaluated
+# against the baselines (UV-space Telea, FSR, nearest texel; mean colour; geometry_nn); the two
+# model ablations (no geometry conditioning, per-patch attention), each fine-tuned from its own
+# base, on the urchin and the cylinder. About 75 minutes on 2 CPU cores.
 name: benchmark
 seed: 0
 keep_going: true
@@ -20,19 +21,20 @@ stages:
   delight: {}
   backproject: {}
   build_patches: {params: {patch_size: 32, patches_per_view: 64}}
-  train:    # lr above the paper's 1e-4: a from-scratch model gets only a few thousand CPU steps
-    params: &train {steps: 3000, lr: 0.0005, channels: [32, 64, 96], attention_resolutions: [8],
-                    eval_every: 500, checkpoint_every: 250}
-  train_no_geometry: {stage: train, params: {<<: *train, geometry: false}, meshes: [urchin]}
-  train_per_patch: {stage: train, params: {<<: *train, attention: per_patch}, meshes: [urchin]}
+  train:    # fine-tunes of the shipped base models (each ablation has its own base)
+    params: &train {steps: 1000, lr: 0.0003, eval_every: 250, checkpoint_every: 250}
+  train_no_geometry:
+    {stage: train, params: {<<: *train, geometry: false}, meshes: [urchin, cylinder]}
+  train_per_patch:
+    {stage: train, params: {<<: *train, attention: per_patch}, meshes: [urchin, cylinder]}
   complete: {}
   complete_no_geometry:
     stage: complete
     inputs: {model: train_no_geometry.model}
-    meshes: [urchin]
+    meshes: [urchin, cylinder]
   complete_per_patch:
     stage: complete
     inputs: {model: train_per_patch.model}
-    meshes: [urchin]
+    meshes: [urchin, cylinder]
   evaluate: {}
   export: {}

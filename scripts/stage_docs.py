@@ -13,8 +13,8 @@ from pipeline.dag import available_stages, load_stage
 from pipeline.stage import Input, MeshSource
 
 ORDER = ["prepare_mesh", "sample_cameras", "render_controls", "prompts", "generate_views",
-         "delight", "backproject", "build_patches", "train", "make_brush", "complete", "fill",
-         "evaluate", "export"]
+         "delight", "backproject", "build_patches", "train", "pretrain", "make_brush", "complete",
+         "fill", "evaluate", "export"]
 
 
 def _default(field) -> str:

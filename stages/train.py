@@ -20,7 +20,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from pipeline import Context, ExternalPath, Params, Resources, stage
+from pipeline import Context, ExternalPath, Input, Params, Resources, stage
 
 
 class TrainingParams(Params):
@@ -89,7 +89,8 @@ class TrainParams(TrainingParams):
 
 
 @stage(
-    inputs={"patch_shards": "build_patches.patch_shards"},
+    inputs={"patch_shards": "build_patches.patch_shards",
+            "base": Input("pretrain.model", optional=True)},
     outputs={"model": "model/", "report": "report/"},
     params=TrainParams,
     resources=Resources(cpus=2),
@@ -100,9 +101,14 @@ def train(ctx: Context[TrainParams]) -> None:
     from stages.model.folder import shipped_base
 
     p = ctx.params
-    base = None
+    # The base: the wired `base` model (a pretrain or another train output), else base_model,
+    # else the shipped base of this geometry / attention setting.
+    base = ctx.inputs["base"]
+    if base is not None and p.init == "scratch":
+        raise ValueError("the base input is wired but init is scratch: set init: base to "
+                         "fine-tune it, or unwire it")
     if p.init == "base":
-        base = p.base_model or shipped_base(p.geometry, p.attention)
+        base = base or p.base_model or shipped_base(p.geometry, p.attention)
         ctx.log.info("fine-tuning %s", base)
     fit_model(ctx, PatchShards(ctx.inputs["patch_shards"]), base)
 

@@ -1,9 +1,9 @@
 """Synchronised diffusion and re-noise-and-finish (paper 4.2, after Liu et al. 2024, SyncMVD).
 
 Targets of one batch are denoised separately but describe one texture. For the first
-`sync_steps` DDIM steps every target's predicted x0 is back-projected into UV space, fused across
-the targets by back-projection weight (texels already known keep their texture), and rendered
-back into each target; the sampler then continues from the fused prediction
+`sync_steps` sampler steps every target's predicted x0 is back-projected into UV space, fused
+across the targets by back-projection weight (texels already known keep their texture), and
+rendered back into each target; the sampler then continues from the fused prediction
 (`sampler.sample`'s x0_hook). The fused texture after the last synchronised step is globally
 consistent but over-smoothed: it is rendered into every target, noised to the time of step
 `steps - renoise_steps` (paper: 18 of 20) and denoised from there per camera (`sample`'s z_t and

@@ -104,19 +104,32 @@ def test_pretrain_over_two_meshes_then_fine_tune(tmp_path):
     assert json.loads((base / "config.json").read_text())["training"]["init"] == "scratch"
     log = s.log_path(node["key"]).read_text()
     assert "2 meshes" in log
-    # fine-tune it: a tiny learning rate keeps the weights at the base's
+    # fine-tune it in a DAG that has both: train's base input wires to pretrain.model, and a
+    # tiny learning rate keeps the weights at the base's
     fine = tmp_path / "fine.yaml"
-    fine.write_text(TINY.replace("tiny_pretrain", "tiny_fine").replace(
-        "  pretrain:\n", "  train:\n").replace(
-        "preview_steps: 1}", f"preview_steps: 1, lr: 1.0e-9, base_model: '{base}'}}").replace(
-        "channels: [8, 16], attention_resolutions: [8],", ""))
+    fine.write_text(TINY.replace("tiny_pretrain", "tiny_fine") + """
+  train: {params: {steps: 2, batch_size: 4, lr: 1.0e-9, eval_every: 2, eval_batches: 1,
+                   preview_steps: 1}}
+""")
     _run(fine, store)
     out = Store(store).read_dag_state("tiny_fine")["nodes"]
+    assert out["pretrain@*"]["key"] == node["key"]  # restored, not retrained
     tuned = s.output_path(out["train@a"]["outputs"]["model"])
     a, b = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
     assert a.keys() == b.keys()
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
     assert json.loads((tuned / "config.json").read_text())["training"]["init"] == str(base)
+    # a wired base with init scratch is a contradiction
+    contradiction = tmp_path / "contradiction.yaml"
+    contradiction.write_text(fine.read_text().replace("tiny_fine", "tiny_bad").replace(
+        "lr: 1.0e-9,", "lr: 1.0e-9, init: scratch,"))
+    run = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(contradiction),
+                          "--store", str(store), "--executor", "inline", "-q"],
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True,
+                         text=True)
+    assert run.returncode == 1
+    bad = Store(store).read_dag_state("tiny_bad")["nodes"]
+    assert "train@a" not in bad or "outputs" not in bad["train@a"]
 
 
 def test_a_base_that_does_not_fit_is_refused(tmp_path):
