@@ -134,14 +134,17 @@ class PatchRetrieval(nn.Module):
         b, _, h, w = channels.shape
         colour, keep = channels[:, :3], channels[:, 3:4]
         # 1. Descriptors of every patch under the four quarter turns: (4, B, 16, g, g) and the
-        #    coverage of each grid cell (4, B, 1, g, g).
-        stats, cover = _normal_statistics(channels[:, 4:7], (channels[:, 4:7] != 0).any(1, True),
-                                          self.grid)
-        turned = [_turn_statistics(stats, r) for r in range(4)]
-        descriptors = torch.stack([self.descriptor(x) for x in turned])
-        covers = torch.stack([torch.rot90(cover, r, dims=(2, 3)) for r in range(4)])
-        if not self.geometry:  # no geometry: every candidate looks alike
-            descriptors = torch.zeros_like(descriptors)
+        #    coverage of each grid cell (4, B, 1, g, g). Without geometry every candidate looks
+        #    alike (and every cell counts as covered).
+        if self.geometry:
+            normals = channels[:, 4:7]
+            stats, cover = _normal_statistics(normals, (normals != 0).any(1, True), self.grid)
+            turned = [_turn_statistics(stats, r) for r in range(4)]
+            descriptors = torch.stack([self.descriptor(x) for x in turned])
+            covers = torch.stack([torch.rot90(cover, r, dims=(2, 3)) for r in range(4)])
+        else:
+            descriptors = channels.new_zeros((4, b, 16, self.grid, self.grid))
+            covers = channels.new_ones((4, b, 1, self.grid, self.grid))
         # 2. Candidates' kept colours turned the same way: (4, B, 3, H, W), (4, B, 1, H, W).
         values = torch.stack([torch.rot90(colour * keep, r, dims=(2, 3)) for r in range(4)])
         kept = torch.stack([torch.rot90(keep, r, dims=(2, 3)) for r in range(4)])

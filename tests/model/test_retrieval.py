@@ -112,7 +112,8 @@ def test_patch_retrieval_ablations():
     assert float(alone(_channels(batch, batch.known)).detach().abs().max()) == 0.0
     blind = PatchRetrieval(tiny_config(geometry=False))
     channels = _channels(batch, batch.known, geometry=False)
-    out = blind(torch.cat([channels, torch.zeros_like(channels[:, :3])], 1)).detach()
+    assert channels.shape[1] == 4  # masked albedo and keep only
+    out = blind(channels).detach()
     # without geometry every other patch and turn weighs the same: patch 0 gets the others'
     # kept colour averaged over turns
     values = torch.stack([torch.rot90(channels[1:, :3] * channels[1:, 3:4], r, dims=(2, 3))
@@ -120,3 +121,14 @@ def test_patch_retrieval_ablations():
     kept = torch.stack([torch.rot90(channels[1:, 3:4], r, dims=(2, 3)) for r in range(4)])
     expected = values.sum((0, 1)) / kept.sum((0, 1)).clamp(min=1e-6)
     torch.testing.assert_close(out[0, :3], expected, atol=1e-5, rtol=0)
+
+
+def test_the_unet_runs_with_every_ablation_setting():
+    batch = synthetic_batch(4, 16)
+    for settings in ({}, {"geometry": False}, {"attention": "per_patch"},
+                     {"retrieval_heads": 0, "patch_retrieval": False}):
+        torch.manual_seed(0)
+        model = PatchUNet(tiny_config(**settings))
+        encoded = model.encode_conditions(make_conditions(batch, batch.known))
+        out = model(torch.zeros(4, 3, 16, 16), torch.full((4,), 500.0), encoded)
+        assert out.shape == (4, 3, 16, 16) and bool(torch.isfinite(out).all()), settings
