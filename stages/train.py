@@ -76,7 +76,8 @@ class TrainingParams(Params):
     checkpoint_every: int = Field(100, ge=1, description="steps between checkpoints")
     eval_every: int = Field(100, ge=1, description="steps between validations")
     eval_batches: int = Field(4, ge=1, description="eval batches per validation")
-    preview_steps: int = Field(5, ge=1, description="sampler steps of the sample grid")
+    preview_steps: int | None = Field(None, ge=1, description="sampler steps of the sample "
+                                      "grid (default: the objective's, as complete uses)")
 
 
 class TrainParams(TrainingParams):
@@ -233,7 +234,7 @@ def _report(folder, model, shards, eval_split, objective, settings, history, inf
         ylabel="loss")
     batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8)).to(device)
     rows = preview(model, batch, objective, step_generator(seed, -1), settings,
-                   steps=p.preview_steps)
+                   steps=p.preview_steps or objective.sampling_defaults[0])
     tiles, labels = [], []
     for name in ("given", "keep", "prediction", "truth"):
         for image in getattr(rows, name).cpu().numpy().transpose(0, 2, 3, 1):

@@ -72,12 +72,11 @@ def sampling_settings(
 ) -> DiffusionSettings:
     """Settings with every step count left None taken from the objective's
     `sampling_defaults`: steps as given, synchronised steps at most that, and the re-noised
-    finish starting at the same step index as the defaults' (the paper's 20 / 8 / 18 re-noises
-    at step 2, so 10 steps re-noise 8)."""
-    default_steps, default_sync, default_renoise = objective.sampling_defaults
+    finish starting at the defaults' step index (the paper's 20 / 8 / 18 re-noises at step 2,
+    so 10 steps re-noise 8)."""
+    default_steps, default_sync, start = objective.sampling_defaults
     steps = default_steps if steps is None else steps
     sync = min(default_sync, steps) if sync_steps is None else sync_steps
-    start = default_steps - default_renoise
     renoise = min(max(steps - start, 1), steps) if renoise_steps is None else renoise_steps
     return DiffusionSettings(steps, sync, renoise, eta, anchor_known)
 

@@ -32,7 +32,7 @@ class RectifiedFlow:
 
     name = "flow"
     clean_time = 1e-3
-    sampling_defaults = (20, 8, 18)  # as the paper's diffusion
+    sampling_defaults = (20, 8, 2)  # as the paper's diffusion
 
     def __init__(self, shift: float = 1.0, logit_mean: float = 0.0, logit_std: float = 1.0):
         if not shift > 0 or not logit_std > 0:

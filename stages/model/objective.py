@@ -50,7 +50,8 @@ class Objective(Protocol):
 
     name: str
     clean_time: float  # time at which clean references enter a batch
-    # (steps, sync_steps, renoise_steps) fill and completion use unless told otherwise
+    # (steps, sync_steps, step index of the re-noised finish) of fill and completion unless
+    # told otherwise
     sampling_defaults: tuple[int, int, int]
 
     def training_times(self, count: int, generator: torch.Generator) -> torch.Tensor:

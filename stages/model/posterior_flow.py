@@ -36,7 +36,9 @@ class PosteriorFlow(RectifiedFlow):
     """
 
     name = "posterior_flow"
-    sampling_defaults = (5, 1, 4)  # the mean fused across cameras, then 4 flow steps
+    # the mean alone, fused across cameras (more steps: the flow from step 1); on the quick
+    # benchmark the 4 detail steps cost 1.3 dB of PSNR and 0.11 SSIM for 0.18 less SWD
+    sampling_defaults = (1, 1, 1)
 
     def __init__(self, mean_share: float = 0.5, detail_time: float = 0.4):
         super().__init__()

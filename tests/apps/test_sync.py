@@ -129,8 +129,8 @@ def test_posterior_flow_fuses_the_mean_then_finishes(ball, steps, sync, renoise,
 
 def test_sampling_settings_follow_the_objective():
     posterior, diffusion = make_objective("posterior_flow"), make_objective("diffusion")
-    assert sampling_settings(posterior) == DiffusionSettings(5, 1, 4)
-    assert sampling_settings(posterior, steps=1) == DiffusionSettings(1, 1, 1)
+    assert sampling_settings(posterior) == DiffusionSettings(1, 1, 1)  # the mean alone
+    assert sampling_settings(posterior, steps=5) == DiffusionSettings(5, 1, 4)
     assert sampling_settings(diffusion) == DiffusionSettings(20, 8, 18)
     assert sampling_settings(diffusion, steps=10) == DiffusionSettings(10, 8, 8)
     assert sampling_settings(diffusion, 10, 2, 5, 0.5, True) == DiffusionSettings(
