@@ -9,8 +9,10 @@ are seeded from the run's seed). Metrics (stages/metrics/protocol.py): patch-dis
 distance over unseen regions (swd; swd_gt against ground truth), SSIM/PSNR over unseen texels
 and from the side opposite the test view, and the error on the known region; LPIPS, FID, CMMD
 and DreamSim when their ONNX networks are given. Output: metrics.json and an HTML report
-(reference view, each method from the opposite side, texture maps, metrics table and plots,
-a lit turntable of the result).
+that opens with a one-line verdict (on how many metrics gloss is best, and which method is
+best most often; stages/metrics/ranking.py), then the reference view, each method from the
+opposite side, texture maps, the metrics table (the best of each column in bold, an arrow
+for the better direction) and plots, and a lit turntable of the result.
 """
 
 from __future__ import annotations
@@ -169,23 +171,31 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif
     from stages.geometry.preview import turntable
     from stages.io.images import read_image
+    from stages.metrics.ranking import BETTER, best_methods, verdict
 
+    methods = result["methods"]
     r = HtmlReport(f"Evaluation of view {view}")
+    r.text(verdict(methods, BETTER))
     r.text(f"Ground truth: {result['ground_truth']}. Known texels: "
            f"{result['known_fraction']:.1%} of the mapped texture. Patch cameras: "
            f"{result['unseen_cameras']} over unseen faces, {result['known_cameras']} over known "
-           "faces. Lower is better for swd, swd_gt and known_error; higher for SSIM and PSNR.")
+           "faces. In the table the best of each column is in bold; an arrow says whether "
+           "higher or lower is better.")
     r.heading("Reference view")
     lit = read_image(views / view / "image.png")[..., :3]
     r.image(contact_sheet([lit, partial, alpha > 0.5], ["test view", "partial texture",
                                                         "known texels"], tile=256),
             "the view every method starts from")
     r.heading("Metrics")
-    rows = [[name, *[m.get(k) for k in TABLE_METRICS]] for name, m in
-            result["methods"].items()]
-    r.table(rows, ["method", *TABLE_METRICS])
-    bar_chart(folder / "metrics.png", result["methods"], [k for k in TABLE_METRICS if any(
-        np.isfinite(m.get(k, np.nan)) for m in result["methods"].values())])
+    names = list(methods)
+    best = best_methods(methods, {k: BETTER[k] for k in TABLE_METRICS})
+    rows = [[name, *[m.get(k) for k in TABLE_METRICS]] for name, m in methods.items()]
+    bold = {(names.index(name), 1 + c) for c, k in enumerate(TABLE_METRICS)
+            for name in best.get(k, [])}
+    r.table(rows, ["method", *[f"{k} {'↑' if BETTER[k] > 0 else '↓'}" for k in TABLE_METRICS]],
+            bold=bold)
+    bar_chart(folder / "metrics.png", methods, [k for k in TABLE_METRICS if any(
+        np.isfinite(m.get(k, np.nan)) for m in methods.values())])
     r.image(folder / "metrics.png", "metrics per method")
     r.heading("From the side opposite the test view")
     tiles = [renders[n].opposite for n in textures]

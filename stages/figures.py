@@ -18,7 +18,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -333,10 +333,12 @@ class HtmlReport:
         self._blocks.append(_Block("image", source=source, caption=str(caption)))
 
     def table(
-        self, rows: Sequence[Sequence[object]], columns: Sequence[str], caption: str = ""
+        self, rows: Sequence[Sequence[object]], columns: Sequence[str], caption: str = "",
+        bold: Collection[tuple[int, int]] = (),
     ) -> None:
         """A table: one header row of column names, then rows of cells (floats shown to 4
-        significant digits, None as an empty cell)."""
+        significant digits, None as an empty cell); the cells at `bold`'s (row, column) indices
+        in bold (the best of a column, say)."""
         columns = [str(c) for c in columns]
         for k, row in enumerate(rows):
             if len(row) != len(columns):
@@ -345,9 +347,12 @@ class HtmlReport:
                     f"{columns})"
                 )
         head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
+        bold = set(bold)
         body = "".join(
-            "<tr>" + "".join(f"<td>{html.escape(_cell(v))}</td>" for v in row) + "</tr>"
-            for row in rows
+            "<tr>" + "".join(
+                f"<td><strong>{html.escape(_cell(v))}</strong></td>" if (k, c) in bold
+                else f"<td>{html.escape(_cell(v))}</td>" for c, v in enumerate(row)) + "</tr>"
+            for k, row in enumerate(rows)
         )
         cap = f"<caption>{html.escape(str(caption))}</caption>" if caption else ""
         self._blocks.append(

@@ -99,6 +99,7 @@ def test_html_report_writes_a_folder_naming_every_image_and_table(tmp_path):
         [["gloss", 0.123456, 21.5], ["telea", 0.25, None]],
         columns=["method", "swd", "psnr_unseen"],
         caption="metrics",
+        bold={(0, 1), (0, 2)},
     )
     index = report.write(tmp_path / "report")
 
@@ -116,7 +117,7 @@ def test_html_report_writes_a_folder_naming_every_image_and_table(tmp_path):
         "<h2>Completions</h2>",
         "Second paragraph &amp; more.",
         "<th>method</th><th>swd</th><th>psnr_unseen</th>",
-        "<td>gloss</td><td>0.1235</td><td>21.5</td>",
+        "<td>gloss</td><td><strong>0.1235</strong></td><td><strong>21.5</strong></td>",
         "<td>telea</td><td>0.25</td><td></td>",
         "<figcaption>lit turntable</figcaption>",
         "<caption>metrics</caption>",

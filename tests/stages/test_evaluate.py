@@ -52,6 +52,9 @@ def test_a_perfect_completion_scores_perfectly_and_the_report_names_every_method
     html = (out["report"] / "index.html").read_text()
     for name in ("gloss", "telea", "nearest"):
         assert name in html
+    assert "gloss is best on " in html  # the verdict line, and the best of a column in bold
+    assert "psnr_unseen ↑" in html and "swd ↓" in html
+    assert "<td><strong>inf</strong></td>" in html
     images = re.findall(r'src="([^"]+)"', html)
     assert len(images) >= 5
     assert all((out["report"] / src).is_file() for src in images)
