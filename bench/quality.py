@@ -29,12 +29,14 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from stages.metrics.ranking import BETTER  # noqa: E402
+
 METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest",
            "mean_colour", "geometry_nn")
 ABLATIONS = ("gloss_no_geometry", "gloss_per_patch_attention")
 UV_BASELINES = ("telea", "fsr", "nearest")
 KEYS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite")
-CLAIM = {"swd": -1, "ssim_unseen": 1, "psnr_unseen": 1}  # metric: +1 higher is better, -1 lower
+CLAIM = ("swd", "ssim_unseen", "psnr_unseen")
 
 
 def main() -> None:
@@ -87,7 +89,8 @@ def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
     """The claim, checked: lines saying which targets hold and by how much."""
     lines = []
     baselines = [m for m in summary if m not in ("gloss", *ABLATIONS)]
-    for key, sign in CLAIM.items():
+    for key in CLAIM:
+        sign = BETTER[key]
         best = max(baselines, key=lambda m: sign * summary[m][key])
         ours, theirs = summary["gloss"][key], summary[best][key]
         won = sign * (ours - theirs) > 0
@@ -105,7 +108,7 @@ def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
         for mesh, m in per_mesh.items():
             if ablation in m:
                 worse = [k for k in ("psnr_unseen", "swd")
-                         if CLAIM[k] * (m[ablation][k] - m["gloss"][k]) < 0]
+                         if BETTER[k] * (m[ablation][k] - m["gloss"][k]) < 0]
                 lines.append(f"{ablation} on {mesh}: worse than gloss on "
                              f"{', '.join(worse) or 'neither'} of psnr_unseen, swd")
     return lines
