@@ -73,6 +73,9 @@ def _plot(curves: dict, baselines: dict, path: Path) -> Path:
             ax.axhline(values[key], linestyle="--", linewidth=1, color=f"C{i + 3}",
                        label=method)
         ax.set_xscale("log")
+        ticks = sorted({s for points in curves.values() for s in points})
+        ax.set_xticks(ticks, [str(s) for s in ticks])
+        ax.minorticks_off()
         ax.set_xlabel("fine-tuning steps")
         ax.set_title(title)
     axes[0].legend(fontsize=7)

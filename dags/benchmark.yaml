@@ -3,7 +3,7 @@
 # 1000-step fine-tune of the shipped base model, completed from one test view and evaluated
 # against the baselines (UV-space Telea, FSR, nearest texel; mean colour; geometry_nn); the two
 # model ablations (no geometry conditioning, per-patch attention), each fine-tuned from its own
-# base, on the urchin and the cylinder. About 75 minutes on 2 CPU cores.
+# base, on the urchin and the cylinder. About 30 minutes on 2 CPU cores.
 name: benchmark
 seed: 0
 keep_going: true
