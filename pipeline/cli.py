@@ -39,7 +39,24 @@ def default_store() -> str:
 
 
 def _store(args: argparse.Namespace) -> Store:
-    return Store(args.store)
+    path = Path(args.store)
+    if path.exists() and not path.is_dir():
+        raise LookupError(f"--store {args.store} is a file, not a store folder: name a folder "
+                          "(it is created if missing) with --store or $GLOSS_STORE")
+    return Store(path)
+
+
+def _slots(text: str) -> int:
+    """--jobs: a positive whole number of CPU slots."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a number of CPU slots: give a whole number of at least 1, or leave "
+            "--jobs out to use every CPU")
+    return value
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -236,7 +253,8 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     p = dag_cmd("run", "run a DAG (or the targets' part of it)")
     p.add_argument("targets", nargs="*", help="stage instances to run (with what they need)")
     p.add_argument("--mesh", action="append", help="only this mesh (repeatable)")
-    p.add_argument("--jobs", "-j", type=int, default=0, help="parallel CPU slots (default: all)")
+    p.add_argument("--jobs", "-j", type=_slots, default=None,
+                   help="parallel CPU slots, at least 1 (default: all)")
     p.add_argument("--executor", choices=["inline", "local", "ray"], default="local")
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster to join (default: $RAY_ADDRESS, else a local cluster)")

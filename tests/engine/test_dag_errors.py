@@ -108,3 +108,24 @@ def test_cli_prints_error_line_and_exits_2(env):
     assert proc.stderr.startswith("gloss: error: ")
     assert "did you mean 'double'?" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("jobs", ["0", "-3", "two"])
+def test_a_bad_jobs_count_is_refused_with_the_fix(env, jobs):
+    proc = env.gloss("run", "dag.yaml", "--jobs", jobs)
+    assert proc.returncode == 2
+    assert f"argument --jobs/-j: '{jobs}' is not a number of CPU slots: give a whole number of " \
+           "at least 1, or leave --jobs out to use every CPU" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_a_store_that_is_a_file_is_refused_and_left_as_it_was(env):
+    store = env.root / "not_a_store.txt"
+    store.write_text("keep me")
+    proc = env.gloss("run", "dag.yaml", store=store)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (f"gloss: error: --store {store} is a file, not a store "
+                                   "folder: name a folder (it is created if missing) with "
+                                   "--store or $GLOSS_STORE")
+    assert store.read_text() == "keep me"
+    assert env.gloss("status", "dag.yaml", store=store).returncode == 2
