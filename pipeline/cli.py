@@ -24,7 +24,7 @@ import time
 from importlib.metadata import entry_points
 from pathlib import Path
 
-from .dag import DagError, load_dag
+from .dag import DagError, load_dag, suggest
 from .display import make_display
 from .executors import make_executor
 from .plan import PlanError
@@ -116,13 +116,19 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_explain(args: argparse.Namespace) -> int:
     dag = load_dag(args.dag)
     if args.instance not in dag.instances:
-        return _fail(f"no stage instance {args.instance!r} in {args.dag}")
+        return _fail(f"no stage instance {args.instance!r} in {args.dag}; "
+                     f"{suggest(args.instance, list(dag.instances))}"
+                     f"instances: {', '.join(dag.instances)}")
     inst = dag.instances[args.instance]
     mesh = None if inst.stage.scope == "all_meshes" else args.mesh
+    meshes = dag.instance_meshes(args.instance)
+    if mesh is not None and mesh not in meshes:
+        return _fail(f"{args.instance} does not run for mesh {mesh!r}; "
+                     f"{suggest(mesh, meshes)}its meshes: {', '.join(meshes)}")
     if inst.stage.scope == "per_mesh" and mesh is None:
-        if len(dag.instance_meshes(args.instance)) != 1:
-            return _fail("this stage runs per mesh: give --mesh ID")
-        mesh = dag.instance_meshes(args.instance)[0]
+        if len(meshes) != 1:
+            return _fail(f"this stage runs per mesh: give --mesh ID (one of {', '.join(meshes)})")
+        mesh = meshes[0]
     runner = Runner(dag, _store(args), targets=[args.instance],
                     meshes=[mesh] if mesh else None)
     for line in runner.explain(args.instance, mesh):

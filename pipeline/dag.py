@@ -173,11 +173,22 @@ def load_stage(package: str, name: str) -> Stage:
 
 
 def available_stages(package: str) -> list[str]:
+    """The modules of `package` that declare a stage of their own name (its sub-packages and
+    helper modules are not stages)."""
     try:
         pkg = importlib.import_module(package)
     except ModuleNotFoundError:
         return []
-    return sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
+    names = []
+    for m in pkgutil.iter_modules(pkg.__path__):
+        if m.ispkg or m.name.startswith("_"):
+            continue
+        try:
+            load_stage(package, m.name)
+        except LookupError:
+            continue
+        names.append(m.name)
+    return sorted(names)
 
 
 def project_root(package: str) -> Path:

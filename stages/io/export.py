@@ -13,8 +13,8 @@ working-atlas image, as any of:
 Textures are written next to the mesh as 8- or 16-bit PNG (sRGB) or EXR (linear), optionally
 also as mipmapped `.tx`. Each tile of the working atlas (one per material, or per material and
 UDIM tile) gets its own material and texture `<name>_<material>.png` or
-`<name>_<material>.<udim>.png`; the UVs stay the user's, which sample the right tile texture
-because every sampler wraps (REPEAT).
+`<name>_<material>.<udim>.png` (`<name>.png` where the material has the asset's name); the
+UVs stay the user's, which sample the right tile texture because every sampler wraps (REPEAT).
 
 Vertex normals are written smooth (area-weighted, shared across UV seams); normals authored in
 the source file are not carried through. OBJ and USD share positions between seam copies again
@@ -195,9 +195,11 @@ def _material_names(tiles: tuple[Tile, ...]) -> list[str]:
 
 
 def _texture_stem(name: str, tile: Tile, key: str) -> str:
-    """`<name>_<material>[_mr][.<udim>]` (UDIM tiles of one material share the stem)."""
+    """`<name>_<material>[_mr][.<udim>]`, `<name>` alone for a material of the asset's own name
+    (UDIM tiles of one material share the stem)."""
     base = re.sub(r"[^A-Za-z0-9_-]+", "_", tile.material).strip("_") or "material"
-    stem = f"{name}_{base}" + ("_mr" if key == "metallic_roughness" else "")
+    stem = (name if base == name else f"{name}_{base}") + (
+        "_mr" if key == "metallic_roughness" else "")
     return f"{stem}.{tile.udim}" if tile.udim_set else stem
 
 

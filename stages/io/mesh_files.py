@@ -99,6 +99,12 @@ def companion_files(path: str | os.PathLike) -> list[Path]:
 def _load_trimesh(path: Path) -> SourceMesh:
     import trimesh
 
+    if path.suffix.lower() == ".obj":
+        with path.open("rb") as f:
+            head = f.read(65536)
+        if b"\0" in head:  # OBJ is text; trimesh would read binary data as an empty mesh
+            raise MeshError(f"{path}: not an OBJ file: it holds binary data, and OBJ is text "
+                            "('v x y z' and 'f a b c' lines); check the file and its extension")
     try:
         scene = trimesh.load_scene(str(path), process=False)
     except Exception as error:  # trimesh raises many kinds; all mean "cannot parse this file"

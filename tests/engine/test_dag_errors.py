@@ -129,3 +129,11 @@ def test_a_store_that_is_a_file_is_refused_and_left_as_it_was(env):
                                    "--store or $GLOSS_STORE")
     assert store.read_text() == "keep me"
     assert env.gloss("status", "dag.yaml", store=store).returncode == 2
+
+
+def test_a_stage_typo_lists_only_real_stages(env):
+    msg = _err(env, "name: t\nmeshes:\n  - {id: a, path: a.txt}\nstages:\n  trian: {}\n")
+    assert "did you mean 'train'?" in msg
+    listed = msg.split("available stages: ")[1].split(", ")
+    assert {"train", "complete", "evaluate", "export", "prepare_mesh"} <= set(listed)
+    assert not {"apps", "geometry", "io", "model", "figures"} & set(listed)  # not stages

@@ -44,6 +44,19 @@ def test_explain_names_each_changed_field(env):
     assert "upstream" in proc.stdout
 
 
+def test_explain_suggests_the_instance_or_mesh_meant(env):
+    proc = env.gloss("explain", "dag.yaml", "dubble", "--mesh", "a")
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == ("gloss: error: no stage instance 'dubble' in dag.yaml; did "
+                                   "you mean 'double'? instances: source, double, length, tail")
+    proc = env.gloss("explain", "dag.yaml", "double", "--mesh", "c")
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == ("gloss: error: double does not run for mesh 'c'; its "
+                                   "meshes: a, b")
+    proc = env.gloss("explain", "dag.yaml", "double")
+    assert "give --mesh ID (one of a, b)" in proc.stderr
+
+
 def test_explain_reports_code_change_by_file(env, tmp_path):
     from pipeline.explain import diff_fields
 

@@ -72,7 +72,7 @@ def spot_export(shared_meshes, tmp_path_factory):
 def test_spot_export_writes_every_format(spot_export):
     *_, folder, files = spot_export
     names = [f.name for f in files]
-    assert names == ["spot.glb", "spot.mtl", "spot.obj", "spot.usdc", "spot.usdz", "spot_spot.png"]
+    assert names == ["spot.glb", "spot.mtl", "spot.obj", "spot.png", "spot.usdc", "spot.usdz"]
     assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no temporary leftovers
 
 

@@ -199,6 +199,9 @@ def test_bad_files_have_clear_errors(tmp_path):
     (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     with pytest.raises(MeshError, match=r"broken.glb: cannot read it as .glb: .*check that the"):
         load_mesh_file(tmp_path / "broken.glb")
+    (tmp_path / "noise.obj").write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(MeshError, match=r"noise.obj: not an OBJ file: it holds binary data"):
+        load_mesh_file(tmp_path / "noise.obj")
     (tmp_path / "broken.usda").write_text("#usda 1.0\n(\n  this is not usd\n")
     with pytest.raises(MeshError, match=r"broken.usda: usd-core cannot open it"):
         load_mesh_file(tmp_path / "broken.usda")
