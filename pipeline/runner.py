@@ -77,14 +77,15 @@ class Runner:
         self.state = store.read_dag_state(dag.name)
 
     # --- shared resolution ---------------------------------------------------------------
-    def _restore(self, node: Node) -> bool:
-        """Key the node and restore it from the store if possible."""
+    def _restore(self, node: Node, discard: bool = True) -> bool:
+        """Key the node and restore it from the store if possible (a corrupted output is
+        removed, unless `discard` is False)."""
         if not self.keys.key(node):
             return False
         if node.instance.name in self.force:
             return False
         cached = self.state["nodes"].get(node.id)
-        outputs = self.store.valid_outputs(node.key, cached)
+        outputs = self.store.valid_outputs(node.key, cached, discard=discard)
         if outputs is None:
             return False
         node.outputs = outputs
@@ -110,6 +111,7 @@ class Runner:
 
     # --- status --------------------------------------------------------------------------
     def status(self) -> list[NodeStatus]:
+        """What a run would do, per node; reads the store and changes nothing in it."""
         out = []
         for node in self.plan.nodes:
             waiting = [d for d in node.upstream() if d.outputs is None]
@@ -117,11 +119,10 @@ class Runner:
                 names = sorted({d.instance.name for d in waiting})
                 out.append(NodeStatus(node, "will-run", [f"upstream {', '.join(names)} will run"]))
                 continue
-            if self._restore(node):
+            if self._restore(node, discard=False):
                 out.append(NodeStatus(node, "cached", []))
                 continue
             out.append(NodeStatus(node, "will-run", self._reasons(node)))
-        self.store.stat_cache.save()
         return out
 
     def _reasons(self, node: Node) -> list[str]:

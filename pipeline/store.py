@@ -114,7 +114,8 @@ class Store:
         _atomic_write(path, json.dumps(manifest, sort_keys=True))
         return path.stat().st_mtime_ns
 
-    def valid_outputs(self, key: str, cached: dict | None = None) -> dict | None:
+    def valid_outputs(self, key: str, cached: dict | None = None,
+                      discard: bool = True) -> dict | None:
         """The verified output records of run `key`, or None if it must be (re)computed.
 
         `cached` is a DAG-state entry {key, manifest_mtime_ns, outputs}; when it matches the
@@ -132,13 +133,14 @@ class Store:
                 return None
             outputs = manifest["outputs"]
         for record in outputs.values():
-            if not self.verify_record(record):
+            if not self.verify_record(record, discard=discard):
                 return None
         return outputs
 
-    def verify_record(self, record: dict, full: bool = False) -> bool:
+    def verify_record(self, record: dict, full: bool = False, discard: bool = True) -> bool:
         """Check an output against its record: one stat per file, a rehash where stats differ
-        (or always, with full=True). A corrupted file is removed from the store."""
+        (or always, with full=True). A corrupted file is removed from the store unless
+        `discard` is False (inspection reads only)."""
         d = record["digest"]
         base = f"{self.root}/outputs/{d[:2]}/{d}/{record['file'].rstrip('/')}"
         ok = True
@@ -152,7 +154,8 @@ class Store:
             if not full and (st.st_size, st.st_mtime_ns, st.st_ino) == (size, mtime_ns, ino):
                 continue
             if st.st_size != size or digest_file(Path(path)) != digest:
-                self._discard(Path(path), digest)
+                if discard:
+                    self._discard(Path(path), digest)
                 ok = False
         return ok
 

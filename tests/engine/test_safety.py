@@ -97,6 +97,26 @@ def test_flipped_byte_is_detected_and_recomputed(env):
     assert env.store.verify() == []
 
 
+def _tree(root):
+    """Every path under the store with its size and modification time."""
+    return {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
+
+
+def test_status_and_explain_report_a_corrupted_output_and_change_nothing(env):
+    first = {n.id: n for n in env.run().nodes}
+    blob = env.store.blob_path(first["double@a"].outputs["data"]["digest"])
+    blob.chmod(0o644)
+    blob.write_bytes(b"tampered")
+    before = _tree(env.store.root)
+    proc = env.gloss("status", "dag.yaml")
+    assert proc.returncode == 1
+    assert "outputs missing or corrupted in the store" in proc.stdout
+    env.gloss("explain", "dag.yaml", "double", "--mesh", "a", check=True)
+    assert _tree(env.store.root) == before  # inspection reads only
+    assert blob.read_bytes() == b"tampered"
+    assert env.ran(env.run()) == {"double@a"}  # the run removes it and recomputes
+
+
 def test_verify_cli_reports_and_repairs(env):
     env.run()
     (blob,) = [p for p in (env.store.root / "blobs").glob("*/*") if p.read_bytes() == b"alpha"]
