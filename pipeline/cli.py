@@ -7,7 +7,7 @@
   gloss lineage PATH_OR_DIGEST                             which runs made it, from which inputs
   gloss gc [--dry-run]                                     delete what no DAG's latest runs use
   gloss pin PATH_OR_DIGEST [--note TEXT] | unpin ... | pins
-  gloss verify [--repair]                                  rehash every blob
+  gloss verify [--repair]                                  check every output of every run
 
 Every command takes --store PATH (default: $GLOSS_STORE or ./artifacts). Commands that other
 packages add (e.g. `gloss fill`) are found through the `gloss.commands` entry point group.
@@ -236,11 +236,15 @@ def cmd_pins(args: argparse.Namespace) -> int:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    bad = _store(args).verify(repair=args.repair)
-    for digest in bad:
-        print(f"corrupted blob {digest}" + (" (removed)" if args.repair else ""))
-    print(f"verify: {len(bad)} corrupted")
-    return 1 if bad else 0
+    problems = _store(args).verify(repair=args.repair)
+    for problem in problems:
+        print(f"{problem}" + (" (removed)" if args.repair else ""))
+    runs = sorted({p.run for p in problems if p.key})
+    print(f"verify: {len(problems)} problem(s) in {len(runs)} run(s)")
+    if runs:
+        print(("the next run redoes: " if args.repair else "`gloss verify --repair` removes "
+               "them; the next run then redoes: ") + ", ".join(runs))
+    return 1 if problems else 0
 
 
 def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
@@ -307,8 +311,10 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     p = sub.add_parser("pins", help="list pinned runs", parents=[store_opt])
     p.set_defaults(fn=cmd_pins)
 
-    p = sub.add_parser("verify", help="rehash every blob in the store", parents=[store_opt])
-    p.add_argument("--repair", action="store_true", help="remove corrupted blobs")
+    p = sub.add_parser("verify", help="check every output of every run (present, size, content)",
+                       parents=[store_opt])
+    p.add_argument("--repair", action="store_true",
+                   help="remove what is bad, so the next run redoes those runs")
     p.set_defaults(fn=cmd_verify)
 
     if plugins:

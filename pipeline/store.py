@@ -55,6 +55,19 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+@dataclass(frozen=True)
+class Problem:
+    """One thing `verify` found wrong: the run it belongs to, the path in the store, and what."""
+
+    run: str  # "instance@mesh (dag)", or "no run" for a blob no run uses
+    path: str  # relative to the store root
+    what: str  # "missing" | "corrupted"
+    key: str | None  # the run's key
+
+    def __str__(self) -> str:
+        return f"{self.run}: {self.path} {self.what}"
+
+
 @dataclass
 class GcReport:
     manifests: int = 0
@@ -392,19 +405,42 @@ class Store:
                     remove(link, "other")
         return report
 
-    def verify(self, repair: bool = False) -> list[str]:
-        """Rehash every blob; return the corrupted ones (removed when repair=True, so the next
-        run recomputes what used them)."""
-        bad = []
-        for path in sorted((self.root / "blobs").glob("*/*")):
-            if digest_file(path) != path.name:
-                bad.append(path.name)
-                if repair:
-                    self._discard(path, path.name)
-        if repair and bad:
-            for key in self.all_manifest_keys():
-                manifest = self.read_manifest(key) or {"outputs": {}}
-                for record in manifest["outputs"].values():
-                    self.verify_record(record, full=True)
-        return bad
+    def verify(self, repair: bool = False) -> list[Problem]:
+        """Check every published output of every run (present, size, content) and every blob
+        (content); return the problems. With `repair`, remove what is bad: the damaged files
+        and blobs, and the manifests of the runs they belong to, so the next run redoes exactly
+        those (and a second verify finds nothing)."""
+        bad_blobs = {p.name for p in sorted((self.root / "blobs").glob("*/*"))
+                     if digest_file(p) != p.name}
+        problems, used = [], set()
+        for key in self.all_manifest_keys():
+            manifest = self.read_manifest(key)
+            if manifest is None:
+                continue
+            run = f"{manifest['instance']}@{manifest.get('mesh') or '*'} ({manifest['dag']})"
+            damaged = []
+            for record in manifest["outputs"].values():
+                base = self.output_path(record)
+                for rel, digest, size, *_ in record["files"]:
+                    used.add(digest)
+                    path = base / rel if rel else base
+                    if not path.is_file():
+                        what = "missing"
+                    elif (path.stat().st_size != size or digest in bad_blobs
+                          or digest_file(path) != digest):
+                        what = "corrupted"
+                    else:
+                        continue
+                    damaged.append((path, digest))
+                    problems.append(Problem(run, str(path.relative_to(self.root)), what, key))
+            if repair and damaged:
+                for path, digest in damaged:
+                    self._discard(path, digest)
+                self.manifest_path(key).unlink(missing_ok=True)
+        for digest in sorted(bad_blobs - used):
+            problems.append(Problem("no run", str(self.blob_path(digest).relative_to(self.root)),
+                                    "corrupted", None))
+            if repair:
+                self._discard(self.blob_path(digest), digest)
+        return problems
 

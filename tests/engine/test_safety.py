@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -90,7 +91,9 @@ def test_flipped_byte_is_detected_and_recomputed(env):
     data[0] ^= 0xFF
     time.sleep(0.01)
     blob.write_bytes(bytes(data))
-    assert env.store.verify() == [record["digest"]]
+    (problem,) = env.store.verify()
+    assert (problem.run, problem.what, problem.key) == ("double@a (t)", "corrupted",
+                                                        first["double@a"].key)
     summary = env.run()
     assert env.ran(summary) == {"double@a"}
     assert env.store.output_path(record).read_text() == "alphaalpha"
@@ -122,10 +125,27 @@ def test_verify_cli_reports_and_repairs(env):
     (blob,) = [p for p in (env.store.root / "blobs").glob("*/*") if p.read_bytes() == b"alpha"]
     blob.chmod(0o644)
     blob.write_bytes(b"alphb")
-    assert env.gloss("verify").returncode == 1
-    assert env.gloss("verify", "--repair").returncode == 1
+    proc = env.gloss("verify")
+    assert proc.returncode == 1
+    assert re.search(r"^source@a \(t\): outputs/../\w+/\S+ corrupted$", proc.stdout, re.M)
+    assert "verify: 1 problem(s) in 1 run(s)" in proc.stdout
+    proc = env.gloss("verify", "--repair")
+    assert proc.returncode == 1 and "the next run redoes: source@a (t)" in proc.stdout
     assert env.gloss("verify").returncode == 0
     assert env.ran(env.run()) == {"source@a"}
+
+
+def test_verify_names_a_missing_output_file_by_run_and_path(env):
+    first = {n.id: n for n in env.run().nodes}
+    record = first["double@b"].outputs["data"]
+    path = env.store.output_path(record)
+    path.unlink()  # deleted by hand: no blob is corrupted, the output is gone
+    (problem,) = env.store.verify()
+    assert str(problem) == f"double@b (t): {path.relative_to(env.store.root)} missing"
+    assert env.store.verify(repair=True) == [problem]
+    assert env.store.verify() == []
+    assert env.ran(env.run()) == {"double@b"}
+    assert env.store.output_path(record).read_text() == "betabeta"
 
 
 def test_failure_reports_stage_mesh_and_log_and_keep_going(env):
