@@ -6,6 +6,7 @@ import json
 import logging
 import os
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -37,21 +38,42 @@ class Progress:
     """Progress of one run: `total` steps, `advance()`, and free-form metrics (loss, steps/s).
 
     It is written, throttled, to a small JSON file the driver shows while the run goes on, and
-    to the run's log every ~10% of the way.
+    to the run's log every ~10% of the way. `done` is work already done before this run (a
+    resumed run): the time left is measured over the work done in this run, at the pace of its
+    last `RATE_WINDOW` seconds (so a run that slows down, e.g. beside another heavy process,
+    says so).
     """
 
-    def __init__(self, path: Path | None, log: logging.Logger, total: int, desc: str):
+    RATE_WINDOW = 30.0
+
+    def __init__(self, path: Path | None, log: logging.Logger, total: int, desc: str,
+                 done: int = 0):
         self._path, self._log = path, log
-        self.total, self.done, self.desc = max(int(total), 0), 0, desc
+        self.total, self.desc = max(int(total), 0), desc
+        self.done = min(max(int(done), 0), self.total) if self.total else max(int(done), 0)
         self.metrics: dict[str, float] = {}
         self._last_write = 0.0
         self._last_logged_tenth = -1
         self._start = time.monotonic()
+        self._samples: deque[tuple[float, int]] = deque([(self._start, self.done)])
         self._write(force=True)
+
+    def left(self) -> float | None:
+        """Seconds still needed at the recent pace; None until some work was done here."""
+        now = time.monotonic()
+        while len(self._samples) > 1 and now - self._samples[1][0] >= self.RATE_WINDOW:
+            self._samples.popleft()
+        since, done_then = self._samples[0]
+        if not self.total or self.done <= done_then:
+            return None
+        return (now - since) / (self.done - done_then) * (self.total - self.done)
 
     def advance(self, n: int = 1, **metrics: float) -> None:
         self.done = min(self.done + n, self.total) if self.total else self.done + n
         self.metrics.update({k: float(v) for k, v in metrics.items()})
+        now = time.monotonic()
+        if now - self._samples[-1][0] >= 1.0:
+            self._samples.append((now, self.done))
         self._write()
 
     def _write(self, force: bool = False) -> None:
@@ -66,7 +88,7 @@ class Progress:
             return
         self._last_write = now
         state = {"desc": self.desc, "done": self.done, "total": self.total,
-                 "elapsed": now - self._start, "metrics": self.metrics}
+                 "elapsed": now - self._start, "left": self.left(), "metrics": self.metrics}
         tmp = self._path.with_name(self._path.name + ".tmp")
         tmp.write_text(json.dumps(state))
         os.replace(tmp, self._path)
@@ -111,8 +133,9 @@ class Context(Generic[P]):
         self.scratch_dir.mkdir(parents=True, exist_ok=True)
         return self.scratch_dir
 
-    def progress(self, total: int, desc: str = "") -> Progress:
-        return Progress(self._progress_path, self.log, total, desc or "progress")
+    def progress(self, total: int, desc: str = "", done: int = 0) -> Progress:
+        """Progress of `total` units, `done` of them already (a run resumed from scratch)."""
+        return Progress(self._progress_path, self.log, total, desc or "progress", done)
 
     def warm(self, name: str, factory: Callable[[], T]) -> T:
         """An object kept for the life of this worker process, built by `factory` once: a loaded

@@ -82,10 +82,9 @@ def _fmt_eta(eta: tuple[float, bool] | float | None) -> str:
 
 
 def _left(state: dict | None) -> float | None:
-    """Seconds a running stage still needs, from its own progress (None until it has some)."""
-    if not state or not state.get("total") or not state.get("done"):
-        return None
-    return state["elapsed"] / state["done"] * (state["total"] - state["done"])
+    """Seconds a running stage still needs, as its own progress measured them (None until it
+    has done some work)."""
+    return state.get("left") if state else None
 
 
 def _inner(state: dict | None) -> str:

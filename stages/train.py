@@ -181,8 +181,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
                 for i in range(p.eval_batches)]
 
     # 3. The loop.
-    progress = ctx.progress(p.steps, "steps")
-    progress.advance(start)
+    progress = ctx.progress(p.steps, "steps", done=start)
     tick = time.monotonic()
     for step in range(start, p.steps):
         generator = tr.step_generator(ctx.seed, step)

@@ -1,0 +1,53 @@
+"""A running stage's time left: measured over this run's work, at its recent pace."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+
+from pipeline import context
+from pipeline.context import Progress
+from pipeline.display import _inner
+
+
+class Clock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    c = Clock()
+    monkeypatch.setattr(context.time, "monotonic", c)
+    return c
+
+
+def _steps(progress: Progress, clock: Clock, count: int, seconds: float) -> None:
+    for _ in range(count):
+        clock.now += seconds
+        progress.advance()
+
+
+def test_a_resumed_run_counts_only_its_own_steps(clock, tmp_path):
+    path = tmp_path / "p.json"
+    progress = Progress(path, logging.getLogger("t"), 4000, "steps", done=1750)
+    assert progress.left() is None  # no step done in this run yet
+    _steps(progress, clock, 10, 0.25)
+    assert progress.done == 1760
+    assert progress.left() == pytest.approx(2240 * 0.25)  # not 2240 * 2.5 s / 1760
+    state = json.loads(path.read_text())
+    assert state["left"] == pytest.approx(2240 * 0.25)
+    assert _inner(state) == "steps 1760/4000  (9m20s left)"
+
+
+def test_the_pace_is_the_recent_one_when_a_run_slows_down(clock):
+    progress = Progress(None, logging.getLogger("t"), 200, "steps")
+    _steps(progress, clock, 100, 1.0)  # 100 s at 1 s a step
+    _steps(progress, clock, 59, 5.55)  # then another process takes the CPU: 5.55 s a step
+    # 41 steps to go at 0.18 steps/s: about 228 s, not the 110 s of the run's mean pace
+    assert progress.left() == pytest.approx(41 * 5.55, rel=0.02)
