@@ -592,6 +592,17 @@ def count_uv_charts(faces: np.ndarray, n_vertices: int) -> int:
     return len(np.unique(labels[f[:, 0]]))
 
 
+def topology_defects(vertices: np.ndarray, faces: np.ndarray) -> tuple[int, int]:
+    """(faces repeating an earlier face's corners, edges shared by more than two faces), with
+    vertices at the same position taken as one (UV seams split vertices, not the surface)."""
+    _, weld = np.unique(np.asarray(vertices), axis=0, return_inverse=True)
+    corners = np.sort(weld.reshape(-1)[np.asarray(faces)], axis=1)
+    duplicates = len(corners) - len(np.unique(corners, axis=0))
+    edges = np.concatenate([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [0, 2]]])
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return int(duplicates), int((counts > 2).sum())
+
+
 def _report(name, original, mesh, tiles, tile_local_uv, n_degenerate, resolution, problems):
     """The JSON-ready report of `prepare_mesh`; adds the UV findings to `problems`."""
     counts, spanning = uv_texel_counts(mesh.uv, mesh.faces, resolution)
@@ -635,6 +646,17 @@ def _report(name, original, mesh, tiles, tile_local_uv, n_degenerate, resolution
             f"{len(tiles)} tiles (material, UDIM tile) composited into one working atlas; export "
             "writes one texture per tile"
         )
+    duplicates, non_manifold = topology_defects(mesh.vertices, mesh.faces)
+    if duplicates:
+        problems.append(
+            f"{duplicates} faces repeat another face's three corners: kept and textured alike, "
+            "but they z-fight in renders; remove them in the modelling tool"
+        )
+    if non_manifold:
+        problems.append(
+            f"{non_manifold} edges are shared by more than two faces (non-manifold): kept; "
+            "patches across them may mix surfaces"
+        )
     return {
         "source": name,
         "faces": int(sum(len(p.faces) for p in original)),
@@ -654,6 +676,8 @@ def _report(name, original, mesh, tiles, tile_local_uv, n_degenerate, resolution
         "uv_out_of_range_vertices": out_of_range,
         "uv_range": uv_range,
         "faces_spanning_tiles": spanning,
+        "duplicate_faces": duplicates,
+        "non_manifold_edges": non_manifold,
         "raster_resolution": resolution,
         "problems": problems,
     }

@@ -121,6 +121,19 @@ def test_degenerate_faces_are_dropped_from_the_working_mesh_only():
     assert "2 degenerate faces" in prepared.report["problems"][0]
 
 
+def test_duplicate_faces_and_non_manifold_edges_are_reported():
+    v, f, uv = _square()
+    clean = prepare_mesh(SourceMesh("clean.obj", (SourcePart("m", v, f, uv),))).report
+    assert (clean["duplicate_faces"], clean["non_manifold_edges"]) == (0, 0)
+    assert not any("corners" in p or "non-manifold" in p for p in clean["problems"])
+    faces = np.concatenate([f, f[3:4]])  # one face twice: its three edges now have 3 faces
+    report = prepare_mesh(SourceMesh("dup.obj", (SourcePart("m", v, faces, uv),))).report
+    assert (report["duplicate_faces"], report["non_manifold_edges"]) == (1, 3)
+    problems = " ".join(report["problems"])
+    assert "1 faces repeat another face's three corners" in problems
+    assert "3 edges are shared by more than two faces (non-manifold)" in problems
+
+
 def test_materials_become_tiles_of_one_atlas_with_their_textures():
     red, blue = _texture(60, 1), _texture(60, 2)
     parts = (
