@@ -167,16 +167,16 @@ def _lineage(store: Store, key: str, depth: int, seen: set[str], indent: str = "
     if manifest is None:
         print(f"{indent}run {key[:16]} (manifest gone: removed by gc?)")
         return
+    run = f"run {key[:16]} {manifest['instance']}@{manifest['mesh'] or '*'}"
+    if key in seen:
+        print(f"{indent}{run} (shown above)")
+        return
+    seen.add(key)
     when = time.strftime("%Y-%m-%d %H:%M", time.localtime(manifest["timings"]["started"]))
-    print(f"{indent}run {key[:16]} {manifest['instance']}@{manifest['mesh'] or '*'} "
-          f"(stage {manifest['stage']}, dag {manifest['dag']}, {when}, "
+    print(f"{indent}{run} (stage {manifest['stage']}, dag {manifest['dag']}, {when}, "
           f"{manifest['timings']['seconds']:.2f} s)")
     outs = ", ".join(f"{n} {r['digest'][:12]}" for n, r in manifest["outputs"].items())
     print(f"{indent}  outputs: {outs}")
-    if key in seen:
-        print(f"{indent}  (inputs shown above)")
-        return
-    seen.add(key)
     for name, entry in manifest["inputs"].items():
         if entry is None:
             print(f"{indent}  input {name}: none")

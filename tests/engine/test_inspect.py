@@ -83,6 +83,16 @@ def test_lineage_walks_back_to_the_mesh_file(env):
     assert "tail@a" in env.gloss("lineage", str(copy)).stdout
 
 
+def test_lineage_shows_a_run_reached_twice_once(env):
+    env.write(env.dag_path.read_text().replace("tail: {}", "tail: {inputs: {extra: double.data}}"))
+    env.run()
+    out = env.gloss("lineage", str(env.store.root / "views/t/a/tail/out.txt"), check=True).stdout
+    lines = [line.strip() for line in out.splitlines()]
+    double = [line for line in lines if line.startswith("run") and "double@a" in line]
+    assert len(double) == 2 and double[1].endswith("double@a (shown above)")
+    assert sum("source@a (stage source" in line for line in lines) == 1
+
+
 def test_gc_keeps_latest_and_pinned_and_removes_the_rest(env):
     env.run()
     old = {n.id: n for n in env.run().nodes}
