@@ -432,6 +432,7 @@ def _validate_params(lines: _Lines, dag: Dag) -> None:
 
 def _validate_wiring(lines: _Lines, dag: Dag) -> None:
     graph: dict[str, set[str]] = {}
+    rewired: dict[tuple[str, str], tuple] = {}  # (consumer, producer): where the DAG wires it
     for name, inst in dag.instances.items():
         graph[name] = set()
         for input_name, wire in inst.wiring.items():
@@ -466,9 +467,18 @@ def _validate_wiring(lines: _Lines, dag: Dag) -> None:
                                       f"{producer.meshes}, but {name!r} needs it for "
                                       f"{missing}; restrict {name!r} with meshes: too")
             graph[name].add(wire.instance)
+            if where in lines.lines:
+                rewired.setdefault((name, wire.instance), where)
     try:
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as exc:
-        cycle = " -> ".join(exc.args[1])
-        raise lines.error(("stages",), f"stages form a cycle: {cycle}; remove one of these "
-                          "inputs") from None
+        nodes = exc.args[1]  # [a, b, ..., a]: each one feeds the next
+        cycle = " -> ".join(nodes)
+        edges = [(nodes[i + 1], nodes[i]) for i in range(len(nodes) - 1)]
+        wired = [rewired[e] for e in edges if e in rewired]
+        if wired:
+            raise lines.error(wired[0], f"this input closes a cycle of stages: {cycle} "
+                              "(each feeds the next); wire it to another instance's "
+                              "output") from None
+        raise lines.error(("stages",), f"stages form a cycle: {cycle} (each feeds the next); "
+                          "remove one of these inputs") from None

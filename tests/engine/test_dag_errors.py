@@ -45,8 +45,12 @@ def test_cycle(env):
     msg = _err(env, HEAD + "stages:\n  source: {}\n"
                "  double: {inputs: {data: triple.data}}\n"
                "  triple: {stage: double, inputs: {data: double.data}}\n")
-    assert "stages form a cycle:" in msg
+    # the error points at the rewired input that closes the cycle, not at `stages:`
+    assert msg.startswith(f"{env.dag_path}:7: stages.double.inputs.data: this input closes a "
+                          "cycle of stages: ") or msg.startswith(
+        f"{env.dag_path}:8: stages.triple.inputs.data: this input closes a cycle of stages: ")
     assert "double -> triple -> double" in msg or "triple -> double -> triple" in msg
+    assert msg.endswith("(each feeds the next); wire it to another instance's output")
 
 
 def test_missing_input_producer(env):
