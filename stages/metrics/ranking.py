@@ -2,9 +2,10 @@
 
 Plain functions over `{method: {metric: value}}` tables (the `methods` of an evaluate
 metrics.json, where an infinite PSNR is written "inf"). A missing, None or NaN value takes no
-part; methods within `tolerance` of the best
-share it; a metric on which every method ties names no winner (it tells the methods nothing
-apart, as known_error does when every method keeps the known texels).
+part; methods within `tolerance` (1e-6: float noise, far below any visible difference) of the
+best share it; a metric on which every method ties names no winner (it tells the methods
+nothing apart, as known_error does when every method keeps the known texels: about 2e-8 each
+on the smoke run).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ BETTER = {"swd": -1, "swd_gt": -1, "ssim_unseen": 1, "psnr_unseen": 1, "ssim_opp
 
 
 def best_methods(methods: Mapping[str, Mapping[str, object]], better: Mapping[str, int],
-                 tolerance: float = 1e-9) -> dict[str, list[str]]:
+                 tolerance: float = 1e-6) -> dict[str, list[str]]:
     """The best method(s) on each metric of `better` that at least two methods have values for
     and on which they do not all tie; in the order of `methods`."""
     for metric, sign in better.items():

@@ -28,6 +28,13 @@ def test_an_infinite_psnr_written_as_json_text_is_the_best():
     assert best_methods(methods, BETTER) == {"psnr_unseen": ["gloss"]}
 
 
+def test_float_noise_is_a_tie():
+    # known_error as the smoke run measures it: every method keeps the known texels
+    methods = {"gloss": {"known_error": 1.9365e-08}, "geometry_nn": {"known_error": 1.9318e-08},
+               "fsr": {"known_error": 2.0393e-08}}
+    assert best_methods(methods, BETTER) == {}
+
+
 def test_a_metric_one_method_has_names_no_winner():
     assert best_methods({"gloss": {"swd": 0.3}, "telea": {}}, {"swd": -1}) == {}
 
