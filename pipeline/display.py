@@ -57,11 +57,20 @@ class _Eta:
         if node.state == "ran":
             self.seconds[node.instance.name].append(node.seconds)
 
-    def eta(self) -> tuple[float, bool] | None:
-        """(seconds, complete): complete is False while some pending stage has no timing yet
-        (the estimate is then a lower bound)."""
+    def eta(self, running: dict[str, dict | None] | None = None) -> tuple[float, bool] | None:
+        """(seconds, complete): a running run counts with the time its own progress says it
+        has left, every other pending run with its stage's mean so far; complete is False
+        while some pending stage has neither (the estimate is then a lower bound)."""
         total, known, complete = 0.0, False, True
-        for name, count in self.pending.items():
+        pending = dict(self.pending)
+        for node_id, state in (running or {}).items():
+            left = _left(state)
+            name = node_id.split("@")[0]
+            if left is not None and pending.get(name, 0) > 0:
+                pending[name] -= 1
+                total += left
+                known = True
+        for name, count in pending.items():
             times = self.seconds.get(name)
             if count and times:
                 total += count * sum(times) / len(times)
@@ -135,7 +144,8 @@ class PlainDisplay:
             return
         self.last = time.monotonic()
         inner = "; ".join(f"{k} {_inner(v)}".strip() for k, v in running.items())
-        self._print(f"[{self.count}/{self.total}] {_fmt_eta(self.eta.eta())} running: {inner}")
+        self._print(f"[{self.count}/{self.total}] {_fmt_eta(self.eta.eta(running))} running: "
+                    f"{inner}")
 
     def finish(self, summary: Summary) -> None:
         for line in _failure_lines(summary):
@@ -183,6 +193,7 @@ class RichDisplay:
         for node_id, state in running.items():
             instance, mesh = node_id.split("@")
             self.bars.update(self.tasks[instance], info=f"{mesh}: {_inner(state)}")
+        self.bars.update(self.overall, info=_fmt_eta(self.eta.eta(running)))
 
     def finish(self, summary: Summary) -> None:
         for task in self.tasks.values():

@@ -51,3 +51,26 @@ def test_the_pace_is_the_recent_one_when_a_run_slows_down(clock):
     _steps(progress, clock, 59, 5.55)  # then another process takes the CPU: 5.55 s a step
     # 41 steps to go at 0.18 steps/s: about 228 s, not the 110 s of the run's mean pace
     assert progress.left() == pytest.approx(41 * 5.55, rel=0.02)
+
+
+def _node(instance: str, mesh: str, seconds: float = 0.0):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(instance=SimpleNamespace(name=instance), id=f"{instance}@{mesh}",
+                           state="ran", seconds=seconds)
+
+
+def test_the_overall_eta_counts_running_stages_before_any_finished():
+    from pipeline.display import _Eta, _fmt_eta
+
+    nodes = [_node("train", "a"), _node("train", "b"), _node("export", "a")]
+    eta = _Eta(nodes, slots=1)
+    assert _fmt_eta(eta.eta()) == "ETA ?"  # nothing finished and nothing measured yet
+    running = {"train@a": {"left": 90.0}}
+    # train@a has 90 s left; train@b and export have no timing yet: a lower bound
+    assert _fmt_eta(eta.eta(running)) == "ETA >1m30s"
+    eta.done(_node("train", "a", seconds=120.0))
+    assert _fmt_eta(eta.eta({"train@b": {"left": 30.0}})) == "ETA >0m30s"
+    eta.done(_node("train", "b", seconds=100.0))
+    eta.done(_node("export", "a", seconds=1.0))
+    assert eta.eta() is None  # nothing left to estimate
