@@ -61,7 +61,7 @@ class _Eta:
         """(seconds, complete): a running run counts with the time its own progress says it
         has left, every other pending run with its stage's mean so far; complete is False
         while some pending stage has neither (the estimate is then a lower bound)."""
-        total, known, complete = 0.0, False, True
+        total, known, complete, longest = 0.0, False, True, 0.0
         pending = dict(self.pending)
         for node_id, state in (running or {}).items():
             left = _left(state)
@@ -69,6 +69,7 @@ class _Eta:
             if left is not None and pending.get(name, 0) > 0:
                 pending[name] -= 1
                 total += left
+                longest = max(longest, left)
                 known = True
         for name, count in pending.items():
             times = self.seconds.get(name)
@@ -77,7 +78,8 @@ class _Eta:
                 known = True
             elif count:
                 complete = False
-        return (total / self.slots, complete) if known else None
+        # the work shared over the slots, but never less than the longest running run's rest
+        return (max(total / self.slots, longest), complete) if known else None
 
 
 def _fmt_eta(eta: tuple[float, bool] | float | None) -> str:

@@ -74,3 +74,11 @@ def test_the_overall_eta_counts_running_stages_before_any_finished():
     eta.done(_node("train", "b", seconds=100.0))
     eta.done(_node("export", "a", seconds=1.0))
     assert eta.eta() is None  # nothing left to estimate
+
+
+def test_the_overall_eta_is_never_below_the_longest_running_run():
+    from pipeline.display import _Eta
+
+    eta = _Eta([_node("train", "a"), _node("train", "b")], slots=2)
+    assert eta.eta({"train@a": {"left": 50.0}}) == (50.0, False)  # not 50 s over two slots
+    assert eta.eta({"train@a": {"left": 50.0}, "train@b": {"left": 30.0}}) == (50.0, True)
