@@ -102,6 +102,12 @@ class Store:
         return self.root / "tmp" / f"{key}.progress.json"
 
     def new_tmp(self, key: str) -> Path:
+        """A fresh work folder for a run of `key`; call it holding the key's lock. Work folders
+        that earlier, interrupted attempts of the same key left are removed first (no other
+        process can be using them while the lock is held)."""
+        for old in (self.root / "tmp").glob(f"{key}.*"):
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
         path = self.root / "tmp" / f"{key}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
         path.mkdir(parents=True)
         return path

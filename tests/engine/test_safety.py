@@ -30,9 +30,13 @@ def test_killed_stage_leaves_no_manifest_and_next_run_recomputes(env):
     assert proc.returncode != 0
     assert _manifests(env.store, "steps") == []
     assert len(_manifests(env.store, "source")) == 1  # what finished before the kill stays
+    left = [p for p in (env.store.root / "tmp").iterdir() if p.is_dir()]
+    assert len(left) == 1  # the killed attempt's work folder
     proc = env.gloss("run", "dag.yaml", "--executor", "inline", check=True)
     assert "ran=1 restored=1 failed=0" in proc.stdout
     assert len(_manifests(env.store, "steps")) == 1
+    assert not left[0].exists()  # the next attempt of the same key removed it
+    assert list((env.store.root / "tmp").iterdir()) == []
 
 
 def test_killed_worker_in_pool_is_reported_with_log_and_nothing_published(env):
