@@ -184,73 +184,79 @@ class Runner:
                     self._save_state()
                     last_save = time.monotonic()
 
-        while sorter.is_active():
-            for node in sorter.get_ready():
-                if stopping:
-                    node.state = "not_run"
-                    finish(node)
-                elif any(d.state in ("failed", "skipped", "not_run") for d in node.upstream()):
-                    node.state = "skipped"
-                    node.error = "an upstream run failed"
-                    finish(node)
-                elif self._restore(node):
-                    finish(node)
-                else:
-                    queue.append(node)
-            while queue and not stopping:
-                node = queue[0]
-                if node.key in by_key:  # same work already in flight: share it
-                    queue.popleft()
-                    running[by_key[node.key]].append(node)
-                    continue
-                need = min(node.instance.stage.resources.cpus, self.executor.slots)
-                if (isolating and running) or (used and used + need > self.executor.slots):
-                    break
-                queue.popleft()
-                future = self.executor.submit(self._spec(node))
-                running[future] = [node]
-                by_key[node.key] = future
-                used += need
-                node.state = "running"
-                self.display.node_started(node)
-            if not running:
-                if queue and stopping:
-                    for node in queue:
+        try:
+            while sorter.is_active():
+                for node in sorter.get_ready():
+                    if stopping:
                         node.state = "not_run"
                         finish(node)
-                    queue.clear()
-                continue
-            done, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
-            if not done:
-                self.display.progress({n.id: read_progress(self.store, n.key)
-                                       for nodes in running.values() for n in nodes})
-                continue
-            for future in done:
-                nodes = running.pop(future)
-                key = nodes[0].key
-                by_key.pop(key, None)
-                used -= min(nodes[0].instance.stage.resources.cpus, self.executor.slots)
-                isolating.discard(key)
-                try:
-                    result: RunResult = future.result()
-                except BrokenProcessPool:
-                    self.executor.restart()
-                    if key not in retried:
-                        retried.add(key)
-                        isolating.add(key)
-                        queue.extendleft(reversed(nodes))
+                    elif any(d.state in ("failed", "skipped", "not_run") for d in node.upstream()):
+                        node.state = "skipped"
+                        node.error = "an upstream run failed"
+                        finish(node)
+                    elif self._restore(node):
+                        finish(node)
+                    else:
+                        queue.append(node)
+                while queue and not stopping:
+                    node = queue[0]
+                    if node.key in by_key:  # same work already in flight: share it
+                        queue.popleft()
+                        running[by_key[node.key]].append(node)
                         continue
-                    result = RunResult(key, None, True, error="the worker process died (killed "
-                                       "or crashed) on two attempts; see the log",
-                                       log=str(self.store.log_path(key)))
-                except Exception as exc:  # an executor-level failure: report, keep the driver up
-                    result = RunResult(key, None, True, error=f"{type(exc).__name__}: {exc}",
-                                       log=str(self.store.log_path(key)))
-                for node in nodes:
-                    self._record(node, result)
-                    finish(node)
-                if result.error and not self.keep_going:
-                    stopping = True
+                    need = min(node.instance.stage.resources.cpus, self.executor.slots)
+                    if (isolating and running) or (used and used + need > self.executor.slots):
+                        break
+                    queue.popleft()
+                    future = self.executor.submit(self._spec(node))
+                    running[future] = [node]
+                    by_key[node.key] = future
+                    used += need
+                    node.state = "running"
+                    self.display.node_started(node)
+                if not running:
+                    if queue and stopping:
+                        for node in queue:
+                            node.state = "not_run"
+                            finish(node)
+                        queue.clear()
+                    continue
+                done, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+                if not done:
+                    self.display.progress({n.id: read_progress(self.store, n.key)
+                                           for nodes in running.values() for n in nodes})
+                    continue
+                for future in done:
+                    nodes = running.pop(future)
+                    key = nodes[0].key
+                    by_key.pop(key, None)
+                    used -= min(nodes[0].instance.stage.resources.cpus, self.executor.slots)
+                    isolating.discard(key)
+                    try:
+                        result: RunResult = future.result()
+                    except BrokenProcessPool:
+                        self.executor.restart()
+                        if key not in retried:
+                            retried.add(key)
+                            isolating.add(key)
+                            queue.extendleft(reversed(nodes))
+                            continue
+                        result = RunResult(key, None, True, error="the worker process died (killed "
+                                           "or crashed) on two attempts; see the log",
+                                           log=str(self.store.log_path(key)))
+                    except Exception as exc:  # an executor-level failure: report, driver stays up
+                        result = RunResult(key, None, True, error=f"{type(exc).__name__}: {exc}",
+                                           log=str(self.store.log_path(key)))
+                    for node in nodes:
+                        self._record(node, result)
+                        finish(node)
+                    if result.error and not self.keep_going:
+                        stopping = True
+        except KeyboardInterrupt:  # what finished is recorded: the next run restores it
+            self._save_state()
+            self.store.stat_cache.save()
+            self.display.finish(summary)
+            raise
         for node in self.plan.nodes:
             summary.ran += node.state == "ran"
             summary.restored += node.state == "restored"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -198,3 +199,23 @@ def test_secret_value_never_stored_or_logged(env, monkeypatch):
     failed = env.run()
     (node,) = [n for n in failed.nodes if n.state == "failed"]
     assert "GLOSS_TEST_KEY" in node.error and "not set" in node.error
+
+
+def test_an_interrupted_run_records_what_finished(env):
+    env.write(STEPS)
+    argv, full_env = env.command("run", "dag.yaml", "--executor", "inline")
+    proc = subprocess.Popen(argv, env={**full_env, "GLOSS_TEST_SLEEP": "0.5"}, cwd=env.root,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (_manifests(env.store, "source") and list(env.store.root.glob("tmp/*.progress.*"))):
+        assert time.monotonic() < deadline, "the run never reached the steps stage"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)  # Ctrl-C while `steps` runs
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "gloss: error: interrupted" in err
+    nodes = env.store.read_dag_state("s")["nodes"]
+    assert set(nodes) == {"source@a"}  # the finished run is recorded, the interrupted one not
+    assert (env.store.root / "views/s/a/source").exists()
+    status = env.gloss("status", "dag.yaml").stdout
+    assert re.search(r"^source\s+cached=1 will-run=0$", status, re.M)
+    assert "ran=1 restored=1 failed=0" in env.gloss("run", "dag.yaml", check=True).stdout
