@@ -430,10 +430,12 @@ class Store:
                 for rel, digest, size, *_ in record["files"]:
                     used.add(digest)
                     path = base / rel if rel else base
+                    blob = self.blob_path(digest)
+                    linked = blob.is_file() and path.is_file() and os.path.samefile(path, blob)
                     if not path.is_file():
                         what = "missing"
-                    elif (path.stat().st_size != size or digest in bad_blobs
-                          or digest_file(path) != digest):
+                    elif path.stat().st_size != size or digest in bad_blobs or not (
+                            linked or digest_file(path) == digest):  # a link: hashed above
                         what = "corrupted"
                     else:
                         continue

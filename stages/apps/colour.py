@@ -219,6 +219,7 @@ def correct_colours(
     colours  : (..., 3) float, linear RGB
     returns  : colours.shape float32, linear RGB in [0, 1]
     """
+    check_correction(method)
     if method == "none":
         colours = _as_colours(colours, "colours")
         _check_finite(colours, "colours")
@@ -230,14 +231,18 @@ def correct_colours(
                 "to match (and reference_mask= to select the known ones)"
             )
         return reinhard_transfer(colours, source_mask, reference, reference_mask)
-    if method == "polynomial":
-        if pred_pairs is None or target_pairs is None:
-            raise ValueError(
-                "colour correction 'polynomial' needs pred_pairs= and target_pairs=, (N, 3) "
-                "predicted and true colours of the same pixels"
-            )
-        return fit_polynomial(pred_pairs, target_pairs, degree).apply(colours)
-    raise ValueError(f"unknown colour correction {method!r}: use one of {COLOUR_CORRECTIONS}")
+    if pred_pairs is None or target_pairs is None:  # polynomial
+        raise ValueError(
+            "colour correction 'polynomial' needs pred_pairs= and target_pairs=, (N, 3) "
+            "predicted and true colours of the same pixels"
+        )
+    return fit_polynomial(pred_pairs, target_pairs, degree).apply(colours)
+
+
+def check_correction(method: str) -> None:
+    """Raise ValueError unless `method` is one of `COLOUR_CORRECTIONS`."""
+    if method not in COLOUR_CORRECTIONS:
+        raise ValueError(f"unknown colour correction {method!r}: use one of {COLOUR_CORRECTIONS}")
 
 
 # -- Helpers -------------------------------------------------------------------------------

@@ -75,13 +75,9 @@ class CompletionSettings:
     dilation: int = 2  # texel rings of seam dilation at the end
 
     def __post_init__(self) -> None:
-        from stages.apps.colour import COLOUR_CORRECTIONS
+        from stages.apps.colour import check_correction
 
-        if self.colour_correction not in COLOUR_CORRECTIONS:
-            raise ValueError(
-                f"colour_correction must be one of {COLOUR_CORRECTIONS}, got "
-                f"{self.colour_correction!r}"
-            )
+        check_correction(self.colour_correction)
         if self.batch_targets < 1 or self.batch_references < 1:
             raise ValueError(
                 f"batch_targets and batch_references must be >= 1, got {self.batch_targets}, "

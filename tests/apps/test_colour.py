@@ -235,3 +235,13 @@ def test_correct_colours_dispatches_and_says_what_is_missing():
         correct_colours("polynomial", pred, pred_pairs=pred)
     with pytest.raises(ValueError, match=r"unknown colour correction 'histogram'.*'reinhard'"):
         correct_colours("histogram", pred)
+
+
+def test_completion_and_fill_settings_refuse_an_unknown_correction():
+    from stages.apps.complete import CompletionSettings
+    from stages.apps.fill import FillSettings
+
+    for settings in (CompletionSettings, FillSettings):
+        assert settings(colour_correction="reinhard").colour_correction == "reinhard"
+        with pytest.raises(ValueError, match=r"unknown colour correction 'histogram': use one"):
+            settings(colour_correction="histogram")

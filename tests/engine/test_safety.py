@@ -151,6 +151,12 @@ def test_verify_names_a_missing_output_file_by_run_and_path(env):
     assert env.store.verify() == []
     assert env.ran(env.run()) == {"double@b"}
     assert env.store.output_path(record).read_text() == "betabeta"
+    # an output replaced by another file of the same size (no longer a link to its blob)
+    path.chmod(0o644)
+    path.unlink()
+    path.write_text("betaBETA")
+    (problem,) = env.store.verify()
+    assert str(problem) == f"double@b (t): {path.relative_to(env.store.root)} corrupted"
 
 
 def test_failure_reports_stage_mesh_and_log_and_keep_going(env):
