@@ -35,7 +35,8 @@ class CompleteParams(Params):
     patch_size: int | None = Field(
         None, ge=8, description="target and reference patch side in px (default: the model's)"
     )
-    brush_patches: int = Field(64, ge=1, description="reference patches sampled from the view")
+    brush_patches: int = Field(512, ge=1, description="reference patches sampled from the "
+                               "view (the references and the geometry prior's sources)")
     batch_targets: int = Field(8, ge=1, description="target patches per batch (paper: 8)")
     batch_references: int = Field(8, ge=1, description="reference patches per batch (paper: 8)")
     steps: int | None = Field(None, ge=1, description="sampler steps (default: the model's "

@@ -29,6 +29,9 @@ class TrainingParams(Params):
     # optimisation (paper: AdamW 1e-4, EMA 0.999, batch 8 with attention across the batch)
     steps: int = Field(2000, ge=1, description="optimisation steps")
     batch_size: int = Field(8, ge=1, description="patches per batch, all from one view")
+    batch_selection: Literal["random", "geometry"] = Field(
+        "random", description="a batch's patches: at random, or an anchor and the patches of "
+        "most similar geometry that do not overlap it (as a completion's references)")
     lr: float = Field(1e-4, gt=0, description="AdamW learning rate")
     weight_decay: float = Field(0.01, ge=0, description="AdamW weight decay")
     ema_decay: float = Field(0.999, ge=0, lt=1, description="EMA decay after its warm-up")
@@ -68,6 +71,10 @@ class TrainingParams(Params):
                                         "retrieval layer (colours of kept pixels read out by "
                                         "geometry); 0: none; default 4 (unet), 0 (sd)")
     geometry: bool = Field(True, description="condition on normals and positions")
+    geometry_prior: int = Field(0, ge=0, description="fill the holes the model sees with the "
+                                "mean known albedo of this many patches of nearest geometry "
+                                "elsewhere (0: the patch's mean kept colour; the shipped bases "
+                                "were pretrained with 0)")
     # run
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
                                                    "available")
@@ -87,6 +94,10 @@ class TrainParams(TrainingParams):
     base_model: ExternalPath | None = Field(None, description="a model folder to fine-tune "
                                             "instead of the shipped base (e.g. a pretrain "
                                             "output)")
+    geometry_prior: int = Field(8, ge=0, description="fill the holes the model sees with the "
+                                "mean known albedo of this many patches of nearest geometry "
+                                "elsewhere (0: the patch's mean kept colour); none without "
+                                "geometry")
 
 
 @stage(
@@ -135,7 +146,8 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     device = torch.device("cuda" if p.device == "cuda" or (
         p.device == "auto" and torch.cuda.is_available()) else "cpu")
     eval_split = "eval" if shards.views("eval") else "train"
-    runtime = {"attention": p.attention, "attention_group": p.attention_group}
+    runtime = {"attention": p.attention, "attention_group": p.attention_group,
+               "geometry_prior": p.geometry_prior if p.geometry else 0}
     if base is None:
         channels = p.channels or (32, 64, 96)
         coarsest = (shards.patch_size // 2 ** (len(channels) - 1),)
@@ -177,7 +189,8 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
         info = ckpt.restore_checkpoint(last, model=model, ema=ema, optimizer=optimizer)
         start, history = info.step, info.extra["history"]
         ctx.log.info("resumed from step %d", start)
-    eval_set = [shards.batch(eval_split, ctx.seed + 1, i, p.batch_size).to(device)
+    eval_set = [shards.batch(eval_split, ctx.seed + 1, i, p.batch_size, p.batch_selection,
+                             config.geometry_prior).to(device)
                 for i in range(p.eval_batches)]
 
     # 3. The loop.
@@ -185,7 +198,8 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     tick = time.monotonic()
     for step in range(start, p.steps):
         generator = tr.step_generator(ctx.seed, step)
-        batch = shards.batch("train", ctx.seed, step, p.batch_size).to(device)
+        batch = shards.batch("train", ctx.seed, step, p.batch_size, p.batch_selection,
+                             config.geometry_prior).to(device)
         logs = tr.training_step(model, optimizer, ema, batch, objective, generator, settings,
                              image_loss)
         history["train"].append([step + 1, logs["loss"], logs["target_loss"],
@@ -231,7 +245,8 @@ def _report(folder, model, shards, eval_split, objective, settings, history, inf
         "train loss": (train[:, 0], train[:, 1]), "val loss (raw)": (val[:, 0], val[:, 1]),
         "val loss (EMA)": (val[:, 0], val[:, 2])}, title="training", xlabel="step",
         ylabel="loss")
-    batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8)).to(device)
+    batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8), p.batch_selection,
+                         model.config.geometry_prior).to(device)
     rows = preview(model, batch, objective, step_generator(seed, -1), settings,
                    steps=p.preview_steps or objective.sampling_defaults[0])
     tiles, labels = [], []

@@ -35,6 +35,8 @@ from stages.apps.sync import (
     fuse_patches,
     synchronised_sample,
 )
+from stages.baselines.geometry_nn import PriorSources, geometry_prior, prior_sources
+from stages.dataset.shards import torch_nchw
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.patches import Patches, render_patches, to_patch_batch
@@ -57,6 +59,7 @@ class ReferencePool(NamedTuple):
     features : descriptors of all brush patches
     colours  : (N, 3) float64 mean known colour of each patch in that channel
     describe : the descriptor used (targets are described the same way)
+    prior    : the patches as sources of the geometry prior (for models that take one)
     """
 
     brush: Brush
@@ -64,6 +67,7 @@ class ReferencePool(NamedTuple):
     features: Features
     colours: np.ndarray
     describe: Descriptor
+    prior: PriorSources
 
 
 class BatchOutput(NamedTuple):
@@ -103,6 +107,7 @@ def reference_pool(
         describe(brush.normals, brush.coverage),
         mean_known_colours(colour, brush.known),
         describe,
+        prior_sources(colour, brush.known, brush.normals, brush.coverage),
     )
 
 
@@ -159,9 +164,16 @@ def inpaint_batch(
         to_patch_batch(pool.brush.patches(chosen), reference_image, pool.channel),
     ]
     fields = ("albedo", "known", "coverage", "normals", "positions")
+    prior = {}
+    if k := model.config.geometry_prior:  # targets' holes show the brush's nearest geometry
+        colour, weight = geometry_prior(normal_statistics(targets.normals, targets.coverage),
+                                        pool.prior, k)
+        rest = (len(chosen), *weight.shape[1:])
+        prior = {"prior": torch_nchw(np.concatenate([colour, np.zeros((*rest, 3))])),
+                 "prior_weight": torch_nchw(np.concatenate([weight, np.zeros(rest)]))}
     batch = PatchBatch(
         **{name: torch.cat([getattr(p, name) for p in parts]) for name in fields},
-        reference=parts[0].reference,
+        reference=parts[0].reference, **prior,
     ).to(device)
     is_target = torch.zeros(batch.batch_size, dtype=torch.bool)
     is_target[: len(cameras)] = True

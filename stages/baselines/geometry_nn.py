@@ -28,6 +28,9 @@ generator. Steps:
 6. Holes: unknown texels that no prediction reached (and unmapped padding) copy the nearest
    known or written texel (`nearest_known`). Known texels never change.
 
+`geometry_prior` is the same copy in patch space, averaged over the k nearest sources: the
+geometry prior a model sees in the holes of its patches (`ModelConfig.geometry_prior`).
+
 Keeps the baseline contract of `stages.baselines.surface`. Deterministic for a given `rng` state:
 all randomness is the camera placement of steps 2-3; the search is exhaustive. Cost is
 `sources` + targets patch renders at `resolution` px, a (targets x 4 sources) descriptor
@@ -37,6 +40,7 @@ distance matrix and one texel projection per target.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -121,7 +125,7 @@ def geometry_nn_fill(
                        zip(cameras, target.gbuffers, strict=True)]
         # 4. Nearest (source, rotation) by geometry; targets without a descriptor drop out.
         best = match(normal_statistics(target.normals, target.coverage, grid),
-                     normal_statistics(source.normals, source.coverage, grid))
+                     normal_statistics(source.normals, source.coverage, grid))[:, 0]
         keep = np.flatnonzero(best >= 0)
         # 5. Copy, blend, write into unknown texels.
         colour, weight = blend(source.albedo[best[keep]], source.known[best[keep]],
@@ -136,15 +140,18 @@ def geometry_nn_fill(
     return keep_known(texture, known, out)
 
 
-def match(target: Features, source: Features) -> np.ndarray:
-    """For each target patch, the source patch with the nearest descriptor.
+def match(target: Features, source: Features, k: int = 1,
+          allowed: np.ndarray | None = None) -> np.ndarray:
+    """For each target patch, the k source patches with the nearest descriptors, nearest first.
 
     target  : Features (B, L, D), valid (B, L); source : Features (S, L, D), valid (S, L)
-    returns : (B,) int64 source index, -1 for a target without a valid location. The distance
-              is the mean over the locations valid in both of the squared difference, each
-              dimension divided by its standard deviation over the valid source locations;
-              only pairs sharing at least half the target's valid locations compete (the most
-              shared source when none does)
+    allowed : (B, S) bool, the sources each target may take (default: all)
+    returns : (B, k) int64 source indices, -1 where fewer than k sources compete and in every
+              column of a target without a valid location. The distance is the mean over the
+              locations valid in both of the squared difference, each dimension divided by
+              its standard deviation over the valid source locations; only allowed pairs
+              sharing at least half the target's valid locations compete (the allowed source
+              sharing most, alone, when none does)
     """
     t, s = target.vectors.astype(np.float64), source.vectors.astype(np.float64)
     mt, ms = target.valid.astype(np.float64), source.valid.astype(np.float64)
@@ -153,23 +160,79 @@ def match(target: Features, source: Features) -> np.ndarray:
             f"target and source descriptors must share (L, D), got {t.shape} and {s.shape}: "
             "compute both with one descriptor and grid"
         )
+    b = len(t)
+    allowed = np.ones((b, len(s)), bool) if allowed is None else np.asarray(allowed, bool)
+    if allowed.shape != (b, len(s)):
+        raise ValueError(f"allowed must be (targets, sources) = {(b, len(s))}, got "
+                         f"{allowed.shape}")
     spread = s[source.valid].std(axis=0) if source.valid.any() else np.ones(s.shape[2])
     t, s = t / np.maximum(spread, 1e-6), s / np.maximum(spread, 1e-6)
     # 1. Masked sums of squared differences as matrix products:
     #    sum_l mt ms |t - s|^2 = (mt |t|^2) ms^T + mt (ms |s|^2)^T - 2 (mt t)(ms s)^T
-    b = len(t)
     t_sq, s_sq = (t**2).sum(axis=2), (s**2).sum(axis=2)
     cross = (t * mt[..., None]).reshape(b, -1) @ (s * ms[..., None]).reshape(len(s), -1).T
     total = np.maximum((mt * t_sq) @ ms.T + mt @ (ms * s_sq).T - 2.0 * cross, 0.0)
-    shared = mt @ ms.T  # (B, S) locations valid in both
+    shared = np.where(allowed, mt @ ms.T, -1.0)  # (B, S) locations valid in both
     # 2. Mean over shared locations among pairs sharing enough; else the most shared.
     enough = shared >= np.maximum(_MIN_SHARED * mt.sum(axis=1, keepdims=True), 1.0)
     distance = np.where(enough, total / np.maximum(shared, 1.0), np.inf)
-    best = np.argmin(distance, axis=1)
-    fallback = ~enough.any(axis=1)
-    best[fallback] = np.argmax(shared[fallback], axis=1)
+    order = np.argsort(distance, axis=1, kind="stable")[:, :k]
+    best = np.where(np.isfinite(np.take_along_axis(distance, order, 1)), order, -1)
+    if best.shape[1] < k:
+        best = np.pad(best, ((0, 0), (0, k - best.shape[1])), constant_values=-1)
+    fallback = ~enough.any(axis=1) & (shared.max(axis=1, initial=-1.0) >= 0)
+    best[fallback, 0] = np.argmax(shared[fallback], axis=1)
     best[~target.valid.any(axis=1)] = -1
     return best.astype(np.int64)
+
+
+class PriorSources(NamedTuple):
+    """The source patches of `geometry_prior`, each in four quarter turns (rotation-major:
+    index r * count + s), described once.
+
+    albedo   : (4S, H, W, 3) float32 ; known : (4S, H, W) float32 {0, 1}
+    features : `normal_statistics` of the turned patches at `grid`
+    count    : S, the unturned sources
+    """
+
+    albedo: np.ndarray
+    known: np.ndarray
+    features: Features
+    count: int
+
+
+def prior_sources(albedo: np.ndarray, known: np.ndarray, normals: np.ndarray,
+                  coverage: np.ndarray, grid: int = 8) -> PriorSources:
+    """Turn and describe S source patches ((S, H, W, 3) / (S, H, W) arrays) for
+    `geometry_prior`."""
+    turned = [(np.rot90(albedo, r, axes=(1, 2)), np.rot90(known, r, axes=(1, 2)),
+               _turn_frame(np.rot90(normals, r, axes=(1, 2)), r),
+               np.rot90(coverage, r, axes=(1, 2))) for r in range(4)]
+    a, k, n, c = (np.concatenate(parts).astype(np.float32) for parts in zip(*turned, strict=True))
+    return PriorSources(a, k, normal_statistics(n, c, grid), len(albedo))
+
+
+def geometry_prior(target: Features, sources: PriorSources, k: int,
+                   allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per target patch, the mean known albedo of its k nearest sources by geometry (`match`
+    over every turn of every source), pixel for pixel in the target's frame: the texture the
+    geometry suggests where a patch is not known.
+
+    target  : `normal_statistics` of the B targets at the sources' grid
+    allowed : (B, S) bool, the (unturned) sources each target may take (default: all)
+    returns : prior (B, H, W, 3) float32 (0 where no copy is known) and weight (B, H, W)
+              float32 in [0, 1], the share of the k copies known at the pixel
+    """
+    if k < 1:
+        raise ValueError(f"geometry_prior needs k >= 1 sources per target, got {k}")
+    turned = None if allowed is None else np.tile(np.asarray(allowed, bool), (1, 4))
+    best = match(target, sources.features, k, turned)  # (B, k)
+    idx = np.maximum(best, 0)
+    known = sources.known[idx] * (best >= 0)[..., None, None]  # (B, k, H, W)
+    total = (sources.albedo[idx] * known[..., None]).sum(axis=1)
+    mass = known.sum(axis=1)
+    prior = total / np.maximum(mass, 1e-6)[..., None]
+    return prior.astype(np.float32), (mass / k).astype(np.float32)
 
 
 def blend(
@@ -253,16 +316,19 @@ def _rotations(patches: Patches) -> Patches:
         albedo.append(np.rot90(patches.albedo, r, axes=(1, 2)))
         known.append(np.rot90(patches.known, r, axes=(1, 2)))
         coverage.append(np.rot90(patches.coverage, r, axes=(1, 2)))
-        n = np.rot90(patches.normals, r, axes=(1, 2))
-        p = np.rot90(patches.positions, r, axes=(1, 2))
-        for _ in range(r):
-            n = np.stack([-n[..., 1], n[..., 0], n[..., 2]], axis=-1)
-            p = np.stack([-p[..., 1], p[..., 0], p[..., 2]], axis=-1)
-        normals.append(n)
-        positions.append(p)
+        normals.append(_turn_frame(np.rot90(patches.normals, r, axes=(1, 2)), r))
+        positions.append(_turn_frame(np.rot90(patches.positions, r, axes=(1, 2)), r))
     return patches._replace(
         albedo=np.concatenate(albedo), known=np.concatenate(known),
         coverage=np.concatenate(coverage), normals=np.concatenate(normals),
         positions=np.concatenate(positions), material=None,
         gbuffers=patches.gbuffers * 4, cameras=patches.cameras * 4)
 
+
+
+def _turn_frame(v: np.ndarray, turns: int) -> np.ndarray:
+    """Camera-frame vectors (..., 3) of an image turned by `turns` quarter turns: each maps
+    (x, y, z) to (-y, x, z)."""
+    for _ in range(turns % 4):
+        v = np.stack([-v[..., 1], v[..., 0], v[..., 2]], axis=-1)
+    return v

@@ -19,13 +19,21 @@ and one sample "<view>_reference" with reference.npy, (r, r, 3) float16, the de-
 downsampled (the batch's global condition). Tar entries carry a fixed time (0) and owner, so
 equal data gives byte-identical shards.
 
-`PatchShards(folder).batch(split, seed, step, size)` draws a batch from one view as a function of
-(seed, step) only, so an interrupted training resumes exactly where it stopped. `ShardSet`
-does the same over the patch shards of many meshes (pretraining).
+`PatchShards(folder).batch(split, seed, step, size, selection)` draws a batch from one view as a
+function of (seed, step) only, so an interrupted training resumes exactly where it stopped.
+`ShardSet` does the same over the patch shards of many meshes (pretraining). A batch is `size`
+patches of the view at random (`selection="random"`), or an anchor patch at random and the
+patches of most similar local geometry that do not overlap it (`"geometry"`, `geometry_picks`):
+the batch a completion sees, targets with references chosen by geometry, so the batch attention
+and retrieval meet geometric matches in training too. With `prior=k` the batch carries the
+geometry prior of its patches (`stages.baselines.geometry_nn.geometry_prior`) from the view's
+other patches: none of the batch (their hidden pixels must not come back as another patch's
+prior) and none overlapping the patch, as a completion's brush lies apart from its targets.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -34,6 +42,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from stages.apps.references import Features
+from stages.baselines.geometry_nn import PriorSources, geometry_prior, prior_sources
 
 FORMAT, VERSION = "gloss.patch_shards", 1
 FIELDS = {
@@ -125,6 +136,7 @@ class PatchShards:
                              f"{self.index.get('version')}, expected {FORMAT} v{VERSION}: "
                              "re-run build_patches")
         self._cache: dict[str, ViewPatches] = {}
+        self._sources: dict[str, PriorSources] = {}
 
     @property
     def patch_size(self) -> int:
@@ -161,22 +173,37 @@ class PatchShards:
         self._cache[shard] = view
         return view
 
-    def choose(self, split: str, seed: int, step: int, size: int) -> tuple[str, np.ndarray]:
-        """(shard, patch indices) of the batch at `step`: a function of (seed, step) only."""
+    def prior_sources(self, shard: str) -> PriorSources:
+        """The view's patches turned and described for `geometry_prior`, made once."""
+        if shard not in self._sources:
+            v = self.load_view(shard)
+            self._sources[shard] = prior_sources(v.albedo, v.known, v.normals, v.coverage)
+        return self._sources[shard]
+
+    def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
+              prior: int = 0):
+        """The PatchBatch of `size` patches of one view at training step `step`, with the
+        geometry prior of `prior` sources per patch (0: none)."""
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in {self.folder}: build_patches made none "
                              "for that split")
         rng = np.random.default_rng([seed, step])
-        entry = views[int(rng.integers(len(views)))]
-        count = entry["count"]
-        picks = rng.choice(count, size=size, replace=count < size)
-        return entry["shard"], np.sort(picks)
+        return self.view_batch(views[int(rng.integers(len(views)))]["shard"], rng, size,
+                               selection, prior)
 
-    def batch(self, split: str, seed: int, step: int, size: int):
-        """The PatchBatch of `size` patches of one view at training step `step`."""
-        shard, picks = self.choose(split, seed, step, size)
-        return self.patch_batch(self.load_view(shard), picks)
+    def view_batch(self, shard: str, rng: np.random.Generator, size: int, selection: str,
+                   prior: int):
+        view = self.load_view(shard)
+        picks = pick_patches(view, rng, size, selection)
+        batch = self.patch_batch(view, picks)
+        if not prior:
+            return batch
+        sources = self.prior_sources(shard)
+        target = Features(sources.features.vectors[picks], sources.features.valid[picks])
+        colour, weight = geometry_prior(target, sources, prior, prior_allowed(view, picks))
+        return dataclasses.replace(
+            batch, prior=torch_nchw(colour), prior_weight=torch_nchw(weight))
 
     @staticmethod
     def patch_batch(view: ViewPatches, picks: np.ndarray):
@@ -185,9 +212,7 @@ class PatchShards:
         from stages.model.batch import PatchBatch
 
         def nchw(a: np.ndarray) -> torch.Tensor:
-            a = a[picks].astype(np.float32)
-            a = a[:, None] if a.ndim == 3 else a.transpose(0, 3, 1, 2)
-            return torch.from_numpy(np.ascontiguousarray(a))
+            return torch_nchw(a[picks])
 
         return PatchBatch(albedo=nchw(view.albedo), known=nchw(view.known),
                           coverage=nchw(view.coverage), normals=nchw(view.normals),
@@ -221,12 +246,97 @@ class ShardSet:
         """Every mesh's views of `split`, each entry with its "mesh"."""
         return [{**e, "mesh": m} for m, s in self.meshes.items() for e in s.views(split)]
 
-    def batch(self, split: str, seed: int, step: int, size: int):
+    def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
+              prior: int = 0):
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in any of {len(self.meshes)} meshes' shards")
         rng = np.random.default_rng([seed, step])
         entry = views[int(rng.integers(len(views)))]
-        picks = np.sort(rng.choice(entry["count"], size=size, replace=entry["count"] < size))
-        shards = self.meshes[entry["mesh"]]
-        return shards.patch_batch(shards.load_view(entry["shard"]), picks)
+        return self.meshes[entry["mesh"]].view_batch(entry["shard"], rng, size, selection, prior)
+
+
+SELECTIONS = ("random", "geometry")
+
+
+def pick_patches(view: ViewPatches, rng: np.random.Generator, size: int,
+                 selection: str) -> np.ndarray:
+    """Sorted indices of `size` patches of `view` (with repeats only when it has fewer)."""
+    count = len(view.metas)
+    if selection == "random":
+        return np.sort(rng.choice(count, size=size, replace=count < size))
+    if selection == "geometry":
+        return geometry_picks(view, rng, size)
+    raise ValueError(f"unknown batch selection {selection!r}: use one of {SELECTIONS}")
+
+
+def prior_allowed(view: ViewPatches, picks: np.ndarray) -> np.ndarray:
+    """(len(picks), N) bool: the view's patches each picked patch may take its geometry prior
+    from: not one of the batch, and not overlapping it (centres farther apart than the two
+    footprints' half-widths)."""
+    points = np.array([m["point"] for m in view.metas], dtype=np.float64)
+    half = np.array([m["distance"] * np.tan(m["fov"] / 2) for m in view.metas])
+    gap = np.linalg.norm(points[picks][:, None] - points[None], axis=2)
+    allowed = gap > half[picks][:, None] + half[None]
+    allowed[:, picks] = False
+    return allowed
+
+
+def torch_nchw(a: np.ndarray):
+    """(B, H, W) or (B, H, W, C) array -> (B, C, H, W) float32 torch tensor."""
+    import torch
+
+    a = a[:, None] if a.ndim == 3 else a.transpose(0, 3, 1, 2)
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+
+def geometry_picks(view: ViewPatches, rng: np.random.Generator, size: int) -> np.ndarray:
+    """An anchor patch at random and the `size - 1` patches nearest to it by
+    `geometry_descriptors` among those whose centres lie farther from the anchor's than twice
+    its footprint's half-width (no overlap, as a completion's references and targets); random
+    patches make up the rest when too few are left. Sorted indices."""
+    count = len(view.metas)
+    anchor = int(rng.integers(count))
+    points = np.array([m["point"] for m in view.metas], dtype=np.float64)
+    meta = view.metas[anchor]
+    half = meta["distance"] * np.tan(meta["fov"] / 2)
+    apart = np.linalg.norm(points - points[anchor], axis=1) > 2 * half
+    descriptors = geometry_descriptors(view.normals, view.coverage)
+    distance = np.linalg.norm(descriptors - descriptors[anchor], axis=1)
+    order = [int(i) for i in np.argsort(distance, kind="stable") if apart[i]][: size - 1]
+    rest = np.setdiff1d(np.arange(count), [anchor, *order])
+    need = size - 1 - len(order)
+    if need > 0:
+        extra = rng.choice(rest if len(rest) else np.arange(count), size=need,
+                           replace=len(rest) < need)
+        order += [int(i) for i in extra]
+    return np.sort(np.array([anchor, *order]))
+
+
+def geometry_descriptors(normals: np.ndarray, coverage: np.ndarray) -> np.ndarray:
+    """Per patch, statistics of its camera-frame normals that a turn about the view axis leaves
+    unchanged: over blocks of 4, 8 and 16 px, the mean over covered blocks of the mean normal's
+    z and xy length and of the spread along z and in xy, and the covered share; each column
+    divided by its spread over the patches (so every statistic weighs alike).
+
+    normals  : (N, H, W, 3) camera frame, H and W multiples of 16
+    coverage : (N, H, W) {0, 1}
+    returns (N, 13) float64
+    """
+    n = normals.astype(np.float64)
+    c = coverage.astype(np.float64)[..., None]
+    count, h, w, _ = n.shape
+    columns = [c.mean((1, 2, 3))]
+    for k in (4, 8, 16):
+        shape = (count, h // k, k, w // k, k)
+        mass = c.reshape(*shape, 1).sum((2, 4))
+        first = (n * c).reshape(*shape, 3).sum((2, 4)) / np.maximum(mass, 1e-9)
+        second = (n**2 * c).reshape(*shape, 3).sum((2, 4)) / np.maximum(mass, 1e-9)
+        spread = np.sqrt(np.maximum(second - first**2, 0.0))
+        valid = (mass[..., 0] >= k * k / 2).astype(np.float64)
+        blocks = np.maximum(valid.sum((1, 2)), 1.0)
+        for x in (first[..., 2], np.hypot(first[..., 0], first[..., 1]), spread[..., 2],
+                  np.hypot(spread[..., 0], spread[..., 1])):
+            columns.append((x * valid).sum((1, 2)) / blocks)
+    d = np.stack(columns, 1)
+    return d / np.maximum(d.std(0), 1e-9)

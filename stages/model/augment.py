@@ -17,6 +17,7 @@ reversed (rho -> 1 - rho before the rest), a palette remap no channel gain can r
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -50,9 +51,10 @@ class ColourAugment:
 def colour_augment(
     batch: PatchBatch, generator: torch.Generator, settings: ColourAugment
 ) -> PatchBatch:
-    """The batch with one colour transform applied to every patch's albedo and to the reference
-    (unknown pixels stay 0). Draws a fixed number of values from `generator` whether or not the
-    batch is transformed, so the draws after it do not depend on the outcome."""
+    """The batch with one colour transform applied to every patch's albedo and geometry prior and
+    to the reference (unknown pixels stay 0). Draws a fixed number of values from `generator`
+    whether or not the batch is transformed, so the draws after it do not depend on the outcome.
+    """
     draws = torch.rand(17, generator=generator, dtype=torch.float64)
     perm = torch.randperm(3, generator=generator)
     if float(draws[0]) >= settings.probability:
@@ -69,11 +71,6 @@ def colour_augment(
         x = torch.movedim(x, channel_dim, -1) @ matrix.T.to(x.device) + offset.float().to(x.device)
         return torch.movedim(x, -1, channel_dim).clamp(0.0, 1.0)
 
-    return PatchBatch(
-        albedo=transform(batch.albedo, 1) * batch.known,
-        known=batch.known,
-        coverage=batch.coverage,
-        normals=batch.normals,
-        positions=batch.positions,
-        reference=transform(batch.reference, 0),
-    )
+    prior = None if batch.prior is None else transform(batch.prior, 1) * (batch.prior_weight > 0)
+    return dataclasses.replace(batch, albedo=transform(batch.albedo, 1) * batch.known,
+                               reference=transform(batch.reference, 0), prior=prior)

@@ -6,7 +6,9 @@ full reference view shared by the batch. The model works in model space x = 2 rh
 
 `Conditions` is what the denoiser is conditioned on. Its masked albedo shows the kept pixels and
 replaces every other pixel by the mean kept colour of the patch (paper 3.4, "Masking Details"),
-so the colour of holes never reaches the network.
+so the colour of holes never reaches the network; where the batch carries a geometry prior (the
+mean known albedo of the patches of nearest geometry elsewhere on the surface,
+`stages.baselines.geometry_nn.geometry_prior`), its holes show that prior instead.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ class PatchBatch:
     positions : (B, 3, H, W) positions relative to the centre pixel's point, camera frame, units of
                 the unit-cube-normalised mesh (patch extents ~0.05-0.3), 0 off the mesh
     reference : (3, h, w) linear [0, 1] downsampled full reference albedo view (e.g. 64 x 64)
+    prior     : (B, 3, H, W) linear [0, 1] geometry prior of the patches' holes, or None
+    prior_weight : (B, 1, H, W) [0, 1] where the prior holds (0: none), given with `prior`
     """
 
     albedo: torch.Tensor
@@ -35,11 +39,16 @@ class PatchBatch:
     normals: torch.Tensor
     positions: torch.Tensor
     reference: torch.Tensor
+    prior: torch.Tensor | None = None
+    prior_weight: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
+        if (self.prior is None) != (self.prior_weight is None):
+            raise ValueError("prior and prior_weight come together: give both or neither")
         fields = {
             name: torch.as_tensor(getattr(self, name), dtype=torch.float32)
             for name in ("albedo", "known", "coverage", "normals", "positions", "reference")
+            + (("prior", "prior_weight") if self.prior is not None else ())
         }
         albedo = fields["albedo"]
         if albedo.ndim != 4 or albedo.shape[1] != 3 or 0 in albedo.shape:
@@ -49,8 +58,9 @@ class PatchBatch:
         b, _, h, w = albedo.shape
         if h != w:
             raise ValueError(f"patches must be square, got H x W = {h} x {w}")
-        for name, c in (("known", 1), ("coverage", 1), ("normals", 3), ("positions", 3)):
-            if tuple(fields[name].shape) != (b, c, h, w):
+        for name, c in (("known", 1), ("coverage", 1), ("normals", 3), ("positions", 3),
+                        ("prior", 3), ("prior_weight", 1)):
+            if name in fields and tuple(fields[name].shape) != (b, c, h, w):
                 raise ValueError(
                     f"{name} must be (B, {c}, H, W) = ({b}, {c}, {h}, {w}) like albedo, "
                     f"got {tuple(fields[name].shape)}"
@@ -73,20 +83,17 @@ class PatchBatch:
 
     def to(self, device: torch.device | str) -> PatchBatch:
         """The same batch on `device`."""
-        return PatchBatch(
-            **{
-                name: getattr(self, name).to(device)
-                for name in ("albedo", "known", "coverage", "normals", "positions", "reference")
-            }
-        )
+        return PatchBatch(**{name: None if value is None else value.to(device)
+                             for name, value in self.__dict__.items()})
 
 
 @dataclass(frozen=True, eq=False)
 class Conditions:
     """Per-patch conditions of the denoiser, in model space (pixel resolution).
 
-    masked_albedo : (B, 3, H, W) float in [-1, 1], 2 rho - 1 where `keep`, the patch's mean kept
-                    colour elsewhere (see `fill_unknown`)
+    masked_albedo : (B, 3, H, W) float in [-1, 1], 2 rho - 1 where `keep`, elsewhere the
+                    batch's geometry prior where it holds, else the patch's mean kept colour
+                    (see `fill_unknown`)
     keep          : (B, 1, H, W) {0, 1}, 1 = given to the model, 0 = to inpaint
     normals       : (B, 3, H, W) camera-frame unit normals, 0 off the mesh
     positions     : (B, 3, H, W) relative positions in world units (the model rescales them)
@@ -159,8 +166,12 @@ def make_conditions(batch: PatchBatch, keep: torch.Tensor) -> Conditions:
             "keep marks pixels without ground truth (keep > known): "
             "pass keep = known * (1 - hidden)"
         )
+    masked = fill_unknown(to_model_space(batch.albedo), keep)
+    if batch.prior is not None:
+        masked = torch.where((keep == 0) & (batch.prior_weight > 0),
+                             to_model_space(batch.prior), masked)
     return Conditions(
-        masked_albedo=fill_unknown(to_model_space(batch.albedo), keep),
+        masked_albedo=masked,
         keep=keep,
         normals=batch.normals,
         positions=batch.positions,

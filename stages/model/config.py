@@ -38,6 +38,9 @@ class ModelConfig:
     attention: Literal["batch", "per_patch"] = "batch"  # all patches attend jointly, or each alone
     attention_group: int = 0  # patches per attention subgroup (bounds memory); 0: the whole batch
     geometry: bool = True  # feed camera-frame normals and relative positions (ablation: False)
+    # source patches of nearest geometry whose mean known albedo fills the holes of the masked
+    # albedo (stages.baselines.geometry_nn.geometry_prior); 0: the patch's mean kept colour
+    geometry_prior: int = 0
     position_scale: float = (
         10.0  # positions are multiplied by this (patch extents 0.05-0.3 -> O(1))
     )
@@ -66,6 +69,11 @@ class ModelConfig:
             )
         if self.attention not in ATTENTION_MODES:
             raise ValueError(f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
+        if self.geometry_prior < 0 or (self.geometry_prior and not self.geometry):
+            raise ValueError(
+                f"geometry_prior must be >= 0 and needs geometry, got {self.geometry_prior} with "
+                f"geometry={self.geometry}: set geometry_prior 0 for the no-geometry model"
+            )
         if self.retrieval_heads is None:
             object.__setattr__(self, "retrieval_heads", 4 if self.backbone == "unet" else 0)
         if self.retrieval_heads < 0 or min(self.retrieval_dim, self.retrieval_size,

@@ -89,15 +89,13 @@ def test_shards_are_readable_with_the_documented_shapes_and_frames(smoke_data):
 def test_a_batch_comes_from_one_view_and_depends_on_seed_and_step_only(smoke_data):
     folder = smoke_data.path("build_patches", "patch_shards")
     shards = PatchShards(folder)
-    for step in range(20):
-        shard, picks = shards.choose("train", seed=7, step=step, size=8)
-        assert shard.startswith("train/") and len(picks) == 8
     a = shards.batch("train", 7, 3, 8)
     b = PatchShards(folder).batch("train", 7, 3, 8)
     assert a.albedo.shape == (8, 3, PATCH, PATCH)
     assert all(np.array_equal(getattr(a, f), getattr(b, f))
                for f in ("albedo", "known", "normals", "positions", "reference"))
-    assert {shards.choose("train", 7, s, 8)[0] for s in range(40)} != 1  # several views used
+    references = {shards.batch("train", 7, s, 8).reference.sum().item() for s in range(40)}
+    assert len(references) > 1  # several views used
 
 
 def test_same_seed_gives_identical_bytes(smoke_data, tmp_path):
