@@ -29,6 +29,7 @@ from .display import make_display
 from .executors import make_executor
 from .plan import PlanError
 from .runner import Runner
+from .slots import SlotSettingError
 from .store import Store
 
 HEX = re.compile(r"^[0-9a-f]{6,64}$")
@@ -264,7 +265,8 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     p.add_argument("targets", nargs="*", help="stage instances to run (with what they need)")
     p.add_argument("--mesh", action="append", help="only this mesh (repeatable)")
     p.add_argument("--jobs", "-j", type=_slots, default=None,
-                   help="parallel CPU slots, at least 1 (default: all)")
+                   help="CPU slots of this run, at least 1 (default: all); all gloss "
+                        "processes on the machine share $GLOSS_MACHINE_SLOTS (default: all CPUs)")
     p.add_argument("--executor", choices=["inline", "local", "ray"], default="local")
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster to join (default: $RAY_ADDRESS, else a local cluster)")
@@ -333,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
-    except (DagError, PlanError) as exc:
+    except (DagError, PlanError, SlotSettingError) as exc:
         return _fail(str(exc))
     except LookupError as exc:
         return _fail(str(exc))

@@ -22,6 +22,10 @@ class Display(Protocol):
 
     def progress(self, running: dict[str, dict | None]) -> None: ...
 
+    def waiting(self, reason: str | None) -> None:
+        """Why no further run starts now (e.g. 'waiting for 2 CPU slots: 2 of 2 held by other
+        gloss processes (pid 1234)'); None once runs start again."""
+
     def finish(self, summary: Summary) -> None: ...
 
 
@@ -36,6 +40,9 @@ class QuietDisplay:
         pass
 
     def progress(self, running: dict[str, dict | None]) -> None:
+        pass
+
+    def waiting(self, reason: str | None) -> None:
         pass
 
     def finish(self, summary: Summary) -> None:
@@ -116,7 +123,8 @@ def _failure_lines(summary: Summary) -> list[str]:
 
 
 class PlainDisplay:
-    """One line per executed or failed run, and a progress line every `every` seconds."""
+    """One line per executed or failed run, a progress line every `every` seconds, and why runs
+    wait for CPU slots when they do."""
 
     def __init__(self, slots: int = 1, every: float = 10.0, stream=None):
         self.stream = stream or sys.stderr
@@ -126,6 +134,7 @@ class PlainDisplay:
         self.total, self.count = len(nodes), 0
         self.eta = _Eta(nodes, self.slots)
         self.last = time.monotonic()
+        self.last_wait = -float("inf")
 
     def _print(self, text: str) -> None:
         print(text, file=self.stream, flush=True)
@@ -149,6 +158,13 @@ class PlainDisplay:
         self._print(f"[{self.count}/{self.total}] {_fmt_eta(self.eta.eta(running))} running: "
                     f"{inner}")
 
+    def waiting(self, reason: str | None) -> None:
+        """The first wait is shown at once, later ones at most every `every` seconds (under
+        contention each run may wait: a log line for each would drown the rest)."""
+        if reason is not None and time.monotonic() - self.last_wait >= self.every:
+            self._print(f"[{self.count}/{self.total}] {reason}")
+            self.last_wait = time.monotonic()
+
     def finish(self, summary: Summary) -> None:
         for line in _failure_lines(summary):
             self._print(line)
@@ -168,6 +184,7 @@ class RichDisplay:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
         self.eta = _Eta(nodes, self.slots)
+        self.reason: str | None = None
         self.bars = Progress(TextColumn("{task.description:<28}"), BarColumn(),
                              MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                              console=self.console)
@@ -187,7 +204,7 @@ class RichDisplay:
         self.eta.done(node)
         self.bars.advance(self.tasks[node.instance.name])
         self.bars.advance(self.overall)
-        self.bars.update(self.overall, info=_fmt_eta(self.eta.eta()))
+        self._overall_info(self.eta.eta())
         if node.state == "failed":
             self.console.print(f"[red]FAILED[/red] {node.id}: {node.error}")
 
@@ -195,7 +212,16 @@ class RichDisplay:
         for node_id, state in running.items():
             instance, mesh = node_id.split("@")
             self.bars.update(self.tasks[instance], info=f"{mesh}: {_inner(state)}")
-        self.bars.update(self.overall, info=_fmt_eta(self.eta.eta(running)))
+        self._overall_info(self.eta.eta(running))
+
+    def waiting(self, reason: str | None) -> None:
+        self.reason = reason
+        self._overall_info(self.eta.eta())
+
+    def _overall_info(self, eta: tuple[float, bool] | None) -> None:
+        """The overall bar's text: the ETA, and why runs wait, while they do."""
+        info = _fmt_eta(eta) + (f"  {self.reason}" if self.reason else "")
+        self.bars.update(self.overall, info=info)
 
     def finish(self, summary: Summary) -> None:
         for task in self.tasks.values():

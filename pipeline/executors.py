@@ -1,12 +1,14 @@
 """Executors run `worker.execute(spec)` somewhere and return a future of its `RunResult`.
 
-The interface is small on purpose: `slots` (how many CPUs' worth of runs at once), `submit`,
+The interface is small on purpose: `slots` (the CPUs its runs may use at once: --jobs),
+`on_this_machine` (whether runs take slots from the machine-wide table of `slots.py`), `submit`,
 `restart` (after a worker died) and `shutdown`. The Ray executor lives in `ray_executor.py`.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Protocol
 
@@ -15,6 +17,7 @@ from .worker import RunResult, RunSpec, execute
 
 class Executor(Protocol):
     slots: int
+    on_this_machine: bool
 
     def submit(self, spec: RunSpec) -> Future[RunResult]: ...
 
@@ -24,9 +27,15 @@ class Executor(Protocol):
 
 
 class InlineExecutor:
-    """Runs each stage in the driver process, one at a time (debugging, tests, tiny DAGs)."""
+    """Runs each stage in the driver process, one at a time (debugging, tests, tiny DAGs), with
+    up to `jobs` threads."""
 
-    slots = 1
+    on_this_machine = True
+
+    def __init__(self, jobs: int = os.cpu_count() or 1):
+        if jobs < 1:
+            raise ValueError(f"--jobs must be at least 1, got {jobs}")
+        self.slots = jobs
 
     def submit(self, spec: RunSpec) -> Future[RunResult]:
         future: Future[RunResult] = Future()
@@ -45,6 +54,8 @@ class InlineExecutor:
 
 class LocalExecutor:
     """A pool of `jobs` worker processes on this machine (spawned, so no state is inherited)."""
+
+    on_this_machine = True
 
     def __init__(self, jobs: int):
         if jobs < 1:
@@ -68,7 +79,7 @@ class LocalExecutor:
 
 def make_executor(kind: str, jobs: int, ray_address: str | None = None) -> Executor:
     if kind == "inline":
-        return InlineExecutor()
+        return InlineExecutor(jobs)
     if kind == "local":
         return LocalExecutor(jobs)
     if kind == "ray":

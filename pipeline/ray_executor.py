@@ -7,7 +7,8 @@ store make concurrent drivers compute each key once.
 - Resources: a run asks Ray for the stage's declared CPUs and GPUs. A GPU request on a cluster
   without GPUs becomes 0 (with a one-time warning) instead of waiting forever; a request larger
   than any node is lowered to the largest node. Thread pools are pinned to the declared CPUs by
-  `worker.execute` either way, so results do not change.
+  `worker.execute` either way. Ray's resources are what shares a node among drivers: the
+  machine-wide slot table of the local executors (`slots.py`, GLOSS_MACHINE_SLOTS) is not used.
 - Retries: a run whose worker process dies (killed, out of memory, node lost) is retried up to
   `max_retries` times. Nothing of the dead attempt is published: its manifest is never written.
 - Warm stages (`@stage(warm=True)`, which load a big model through `ctx.warm`) run in long-lived
@@ -107,6 +108,8 @@ class RayExecutor:
     max_retries : extra attempts for a run whose worker process died
     warm_idle_s : seconds an idle warm actor is kept before its resources are released
     """
+
+    on_this_machine = False  # Ray schedules by its own resources, not the machine's slot table
 
     def __init__(self, address: str | None = None, jobs: int = os.cpu_count() or 1,
                  max_retries: int = 2, warm_idle_s: float = 60.0):

@@ -3,6 +3,12 @@
 Scheduling is topological (graphlib) and dynamic: a run is keyed as soon as its inputs are
 known, restored in the driver when its key is in the store (one stat per output file), and
 submitted otherwise. Executors return only output records (digests); artifacts never travel.
+
+CPU slots: a run takes min(its stage's cpus, the executor's slots (--jobs), the machine's slots)
+from this process's budget and, for executors on this machine, the same number from the
+machine-wide slot table (`slots.py`) that all gloss processes share; it runs with that many
+threads. While the table has no slots for the next run, the driver waits (polling every
+POLL_S seconds) and the display says who holds them.
 """
 
 from __future__ import annotations
@@ -21,8 +27,11 @@ from .display import Display, QuietDisplay
 from .executors import Executor
 from .explain import diff_fields
 from .plan import KeyMaker, Node, Plan, PlanError, build_plan, input_paths
+from .slots import SlotGrant, SlotTable
 from .store import Store
 from .worker import RunResult, RunSpec, read_progress
+
+POLL_S = 0.5  # how often the driver looks at finished runs, progress and free machine slots
 
 
 @dataclass
@@ -62,8 +71,11 @@ class Runner:
                  targets: list[str] | None = None, meshes: list[str] | None = None,
                  force: Iterable[str] = (), keep_going: bool | None = None,
                  display: Display | None = None, echo_log: bool = False,
-                 pinned: bool = False):
+                 pinned: bool = False, machine: SlotTable | None = None):
+        """`machine`: the machine's slot table for an executor on this machine (default: the
+        one $GLOSS_MACHINE_SLOTS and $GLOSS_SLOT_DIR name, opened when the run starts)."""
         self.dag, self.store, self.executor = dag, store, executor
+        self.machine = machine
         self.plan: Plan = build_plan(dag, targets, meshes)
         self.force = set(force)
         unknown = self.force - set(dag.instances)
@@ -92,7 +104,8 @@ class Runner:
         node.state = "restored"
         return True
 
-    def _spec(self, node: Node) -> RunSpec:
+    def _spec(self, node: Node, cpus: int) -> RunSpec:
+        """The run spec of `node`, to run with `cpus` threads (not part of its key)."""
         paths, entries = input_paths(self.store, node)
         stage = node.instance.stage
         params = self.dag.params_for(node.instance.name, node.mesh.id if node.mesh else None)
@@ -103,7 +116,7 @@ class Runner:
             meshes=self.dag.meshes if stage.scope == "all_meshes" else [],
             inputs=paths, manifest_inputs=entries, fields=node.fields,
             code_modules=self.keys.code(stage.module).modules, seed=node.fields["seed"],
-            cpus=stage.resources.cpus, gpus=stage.resources.gpus, warm=stage.warm,
+            cpus=cpus, gpus=stage.resources.gpus, warm=stage.warm,
             force=node.instance.name in self.force,
             pinned=self.pinned, echo_log=self.echo_log,
             sys_path=[str(self.dag.project_root)],
@@ -164,11 +177,21 @@ class Runner:
         by_key: dict[str, Future] = {}
         retried: set[str] = set()  # keys whose worker died once: retried one at a time
         isolating: set[str] = set()
+        machine = self._machine()
+        budget = min(self.executor.slots, machine.size) if machine else self.executor.slots
+        held: dict[Future, tuple[int, SlotGrant | None]] = {}  # slots of each run in flight
         used = 0
+        waiting: str | None = None  # why the next run waits for the machine's slots
         stopping = False
         self.display.start(self.plan.nodes)
 
         last_save = time.monotonic()
+
+        def show_waiting(reason: str | None) -> None:
+            nonlocal waiting
+            if reason != waiting:
+                self.display.waiting(reason)
+                waiting = reason
 
         def finish(node: Node) -> None:
             nonlocal last_save
@@ -204,24 +227,37 @@ class Runner:
                         queue.popleft()
                         running[by_key[node.key]].append(node)
                         continue
-                    need = min(node.instance.stage.resources.cpus, self.executor.slots)
-                    if (isolating and running) or (used and used + need > self.executor.slots):
+                    need = min(node.instance.stage.resources.cpus, budget)
+                    if (isolating and running) or (used and used + need > budget):
                         break
+                    grant = machine.try_acquire(need) if machine else None
+                    if machine and grant is None:  # other gloss processes hold the slots
+                        show_waiting(machine.waiting_line(need))
+                        break
+                    show_waiting(None)
                     queue.popleft()
-                    future = self.executor.submit(self._spec(node))
+                    cpus = need if machine else node.instance.stage.resources.cpus
+                    future = self.executor.submit(self._spec(node, cpus))
+                    if grant is not None:  # given back as soon as the run ends
+                        future.add_done_callback(lambda _, g=grant: g.release())
                     running[future] = [node]
                     by_key[node.key] = future
+                    held[future] = (need, grant)
                     used += need
                     node.state = "running"
                     self.display.node_started(node)
+                    if future.done():  # ran in the driver (inline): record it before the next
+                        break
                 if not running:
                     if queue and stopping:
                         for node in queue:
                             node.state = "not_run"
                             finish(node)
                         queue.clear()
+                    elif queue:  # waiting for the machine's slots, with nothing of ours running
+                        time.sleep(POLL_S)
                     continue
-                done, _ = wait(list(running), timeout=0.5, return_when=FIRST_COMPLETED)
+                done, _ = wait(list(running), timeout=POLL_S, return_when=FIRST_COMPLETED)
                 if not done:
                     self.display.progress({n.id: read_progress(self.store, n.key)
                                            for nodes in running.values() for n in nodes})
@@ -230,7 +266,7 @@ class Runner:
                     nodes = running.pop(future)
                     key = nodes[0].key
                     by_key.pop(key, None)
-                    used -= min(nodes[0].instance.stage.resources.cpus, self.executor.slots)
+                    used -= held.pop(future)[0]
                     isolating.discard(key)
                     try:
                         result: RunResult = future.result()
@@ -252,11 +288,19 @@ class Runner:
                         finish(node)
                     if result.error and not self.keep_going:
                         stopping = True
+                        if machine:
+                            machine.stop_waiting()
         except KeyboardInterrupt:  # what finished is recorded: the next run restores it
             self._save_state()
             self.store.stat_cache.save()
             self.display.finish(summary)
             raise
+        finally:
+            for _, grant in held.values():
+                if grant is not None:
+                    grant.release()
+            if machine:
+                machine.stop_waiting()
         for node in self.plan.nodes:
             summary.ran += node.state == "ran"
             summary.restored += node.state == "restored"
@@ -268,6 +312,13 @@ class Runner:
         summary.seconds = time.time() - start
         self.display.finish(summary)
         return summary
+
+    def _machine(self) -> SlotTable | None:
+        """The machine's slot table when the executor runs stages on this machine (Ray
+        schedules by its own resources and is left out)."""
+        if not self.executor.on_this_machine:
+            return None
+        return self.machine or SlotTable.from_env()
 
     def _record(self, node: Node, result: RunResult) -> None:
         node.seconds, node.log = result.seconds, result.log

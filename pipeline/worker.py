@@ -28,6 +28,9 @@ from .store import SCHEMA, Store
 
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
               "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+# OpenMP threads that finished their work sleep instead of spinning for more (GNU and Intel
+# OpenMP): a spinning thread burns a CPU that another gloss process on the machine was granted.
+PASSIVE_WAIT_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0"}
 
 
 @dataclass
@@ -48,7 +51,7 @@ class RunSpec:
     fields: dict[str, Any]
     code_modules: dict[str, str]
     seed: int
-    cpus: int = 1
+    cpus: int = 1  # threads the run may use (its slots; not part of the key)
     gpus: int = 0
     warm: bool = False
     force: bool = False
@@ -110,9 +113,18 @@ def _remember_loaded(spec: RunSpec) -> None:
 _pinned: tuple[int, int] | None = None
 
 
+def wait_passively() -> None:
+    """Set PASSIVE_WAIT_ENV where the user has not set it. OpenMP reads it once, when torch or
+    numpy loads it, so this runs before the first stage module is imported in a process."""
+    for var, value in PASSIVE_WAIT_ENV.items():
+        os.environ.setdefault(var, value)
+
+
 def pin_threads(cpus: int) -> None:
-    """Pin numpy/torch thread pools to the stage's declared CPUs (libraries loaded later read the
-    environment; loaded ones are limited now), so results do not depend on the executor."""
+    """Pin numpy/torch thread pools to the run's CPU slots (libraries loaded later read the
+    environment; loaded ones are limited now). The count comes from the stage's declared cpus,
+    --jobs and GLOSS_MACHINE_SLOTS, never from how busy the machine is: a run waits for all of
+    its slots rather than starting with fewer."""
     global _pinned
     if _pinned == (cpus, len(sys.modules)):
         return
@@ -159,6 +171,7 @@ def _versions() -> dict[str, str]:
 
 
 def execute(spec: RunSpec) -> RunResult:
+    wait_passively()
     for p in spec.sys_path:
         if p not in sys.path:
             sys.path.insert(0, p)

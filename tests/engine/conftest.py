@@ -70,6 +70,15 @@ class Env:
         return proc
 
 
+@pytest.fixture(autouse=True)
+def own_slot_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Each test's runs (and its `gloss` subprocesses) take CPU slots from a table of their own,
+    not from the machine's, where other gloss processes would make them wait."""
+    monkeypatch.setenv("GLOSS_SLOT_DIR", str(tmp_path / "slots"))
+    monkeypatch.delenv("GLOSS_MACHINE_SLOTS", raising=False)
+    return tmp_path / "slots"
+
+
 @pytest.fixture
 def env(tmp_path: Path) -> Env:
     e = Env(tmp_path)
