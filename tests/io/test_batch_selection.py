@@ -57,16 +57,16 @@ def test_a_geometry_batch_is_the_anchor_and_its_matches_apart_from_it():
     points = np.array([[i, 0.0, 0.0] for i in range(18)])
     points[:3] = 0.0
     view = _view(kinds, points)
-    seen_anchor_zero = False
+    anchors = set()
     for seed in range(40):
         picks = geometry_picks(view, np.random.default_rng(seed), 4)
-        assert len(picks) == 4 and np.all(np.diff(picks) > 0)
-        groups = {kinds[i] for i in picks}
-        assert len(groups) == 1  # the anchor's kind only: three more of it exist apart
-        if 0 in picks:
-            seen_anchor_zero = True
-            assert not {1, 2} & set(picks.tolist())  # overlapping the anchor: left out
-    assert seen_anchor_zero
+        anchor = int(np.random.default_rng(seed).integers(18))  # the first draw
+        anchors.add(anchor)
+        assert anchor in picks and len(picks) == 4 and np.all(np.diff(picks) > 0)
+        assert {kinds[i] for i in picks} == {kinds[anchor]}  # three more of its kind lie apart
+        if anchor < 3:
+            assert not set(range(3)) - {anchor} & set(picks.tolist())  # overlapping: left out
+    assert anchors & {0, 1, 2}
     # the same generator state gives the same batch; random selection keeps its old draw
     np.testing.assert_array_equal(geometry_picks(view, np.random.default_rng(3), 4),
                                   geometry_picks(view, np.random.default_rng(3), 4))

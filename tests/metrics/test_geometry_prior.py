@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from stages.apps.references import normal_statistics
-from stages.baselines.geometry_nn import geometry_prior, match, prior_sources
+from stages.baselines.geometry_nn import _turn_frame, geometry_prior, match, prior_sources
 from stages.model.augment import ColourAugment, colour_augment
 from stages.model.batch import PatchBatch, make_conditions
 
@@ -41,15 +41,16 @@ def _sources():
 def test_the_prior_is_the_nearest_sources_mean_turned_into_the_target_frame():
     sources, albedo = _sources()
     assert sources.albedo.shape == (12, SIDE, SIDE, 3) and sources.count == 3
-    # a y-ramp target is an x-ramp turned a quarter: it takes the two x-ramps, turned
-    target = normal_statistics(_ramp_normals("y")[None], np.ones((1, SIDE, SIDE)))
+    # the target is an x-ramp turned a quarter: it takes the two x-ramps in that turn
+    turned = _turn_frame(np.rot90(_ramp_normals("x"), 1, axes=(0, 1)), 1)
+    target = normal_statistics(turned[None], np.ones((1, SIDE, SIDE)))
     prior, weight = geometry_prior(target, sources, 2)
     assert prior.shape == (1, SIDE, SIDE, 3) and weight.shape == (1, SIDE, SIDE)
     np.testing.assert_allclose(weight, 1.0)
-    best = match(target, sources.features, 2)[0]
-    assert {int(b) % 3 for b in best} == {0, 2}  # the two x-ramps, not the flat source
-    turned = np.rot90(albedo[0], int(best[list(best % 3).index(0)]) // 3, axes=(0, 1))
-    np.testing.assert_allclose(prior[0], (turned + albedo[2]) / 2, atol=1e-6)
+    assert sorted(match(target, sources.features, 2)[0].tolist()) == [3, 5]  # turn 1, 0 and 2
+    expected = (np.rot90(albedo[0], 1, axes=(0, 1)) + albedo[2]) / 2
+    np.testing.assert_allclose(prior[0], expected, atol=1e-6)
+    assert prior[0, -1, :, 0].min() > 0.4 > prior[0, 0, :, 0].max()  # the red left half: bottom
     # k = 1 on a flat target: the flat source exactly
     flat = normal_statistics(_ramp_normals("flat")[None], np.ones((1, SIDE, SIDE)))
     prior, _ = geometry_prior(flat, sources, 1)
