@@ -53,7 +53,8 @@ def test_patch_batch_checks_shapes():
             normals=batch.normals, positions=batch.positions, reference=batch.reference,
         )  # fmt: skip
     with pytest.raises(ValueError, match="patches must be square, got H x W = 16 x 8"):
-        PatchBatch(**{k: v[..., :8] if k != "reference" and v is not None else v for k, v in batch.__dict__.items()})
+        PatchBatch(**{k: v[..., :8] if k != "reference" and v is not None else v
+                      for k, v in batch.__dict__.items()})
     with pytest.raises(ValueError, match=r"reference must be one \(3, h, w\) view"):
         PatchBatch(
             albedo=batch.albedo, known=batch.known, coverage=batch.coverage,
