@@ -1,16 +1,20 @@
 """`gloss`: run, inspect and maintain DAGs and their store.
 
   gloss run DAG [TARGET...] [--mesh ID]... [--jobs N] [--executor inline|local|ray]
-                [--keep-going | --stop-on-failure] [--force INSTANCE]...
+                [--keep-going | --stop-on-failure] [--force INSTANCE]... [--remote URL]
   gloss status DAG [TARGET...] [--mesh ID]... [--json]     exit 1 when work is pending
   gloss explain DAG INSTANCE [--mesh ID]                   what changed in the key, field by field
   gloss lineage PATH_OR_DIGEST                             which runs made it, from which inputs
   gloss gc [--dry-run]                                     delete what no DAG's latest runs use
   gloss pin PATH_OR_DIGEST [--note TEXT] | unpin ... | pins
   gloss verify [--repair]                                  check every output of every run
+  gloss push DAG... [--remote URL]                         upload the DAGs' finished runs
+  gloss pull DAG... [--remote URL]                         download them into the store
 
-Every command takes --store PATH (default: $GLOSS_STORE or ./artifacts). Commands that other
-packages add (e.g. `gloss fill`) are found through the `gloss.commands` entry point group.
+Every command takes --store PATH (default: $GLOSS_STORE or ./artifacts); run, push and pull take
+--remote URL (default: $GLOSS_REMOTE), a shared cache that run restores from before computing.
+Commands that other packages add (e.g. `gloss fill`) are found through the `gloss.commands`
+entry point group.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from .dag import DagError, load_dag, suggest
 from .display import make_display
 from .executors import make_executor
 from .plan import PlanError
+from .remote import Remote, RemoteError
 from .runner import Runner
 from .slots import SlotSettingError
 from .store import Store
@@ -45,6 +50,21 @@ def _store(args: argparse.Namespace) -> Store:
         raise LookupError(f"--store {args.store} is a file, not a store folder: name a folder "
                           "(it is created if missing) with --store or $GLOSS_STORE")
     return Store(path)
+
+
+def _remote(args: argparse.Namespace, required: bool = False) -> Remote | None:
+    """The remote cache that --remote or $GLOSS_REMOTE names (checked reachable), or None."""
+    if not args.remote:
+        if required:
+            raise RemoteError(f"gloss {args.command} needs a remote: give --remote URL (a "
+                              "folder, file:///path or s3://bucket/prefix) or set GLOSS_REMOTE")
+        return None
+    return Remote(args.remote)
+
+
+def _warn(lines: list[str]) -> None:
+    for line in lines:
+        print(f"gloss: warning: {line}", file=sys.stderr)
 
 
 def _slots(text: str) -> int:
@@ -68,16 +88,22 @@ def _fail(message: str, code: int = 2) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     dag = load_dag(args.dag)
     store = _store(args)
+    remote = _remote(args)
+    if remote and not remote.holds_runs:
+        _warn([f"remote {remote} holds no runs yet (nothing was pushed there): runs missing "
+               "from the store are computed"])
     jobs = args.jobs or os.cpu_count() or 1
     executor = make_executor(args.executor, jobs, args.ray_address)
     display = make_display("quiet" if args.quiet else args.display, jobs)
     try:
         runner = Runner(dag, store, executor, targets=args.targets, meshes=args.mesh,
                         force=args.force, keep_going=args.keep_going, display=display,
-                        echo_log=args.verbose)
+                        echo_log=args.verbose, remote=remote)
         summary = runner.run()
     finally:
         executor.shutdown()
+    if remote:
+        _warn(remote.pulled.problems)
     if not args.quiet:
         used = {id(d) for m in runner.plan.nodes for d in m.upstream()}
         sinks = [n for n in runner.plan.nodes if n.outputs and id(n) not in used]
@@ -248,6 +274,40 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def cmd_push(args: argparse.Namespace) -> int:
+    """Upload every finished run of each DAG's current plan (what `status` calls cached)."""
+    remote = _remote(args, required=True)
+    store = _store(args)
+    for path in args.dags:
+        runner = Runner(load_dag(path), store)
+        statuses = runner.status()
+        finished = [s.node.key for s in statuses if s.state == "cached"]
+        report = remote.push(store, finished)
+        print(f"{path}: pushed {report.counts()} to {remote}; {report.present} runs already "
+              f"there; {len(statuses) - len(finished)} runs not finished here (`gloss run` them "
+              "first)")
+    return 0
+
+
+def cmd_pull(args: argparse.Namespace) -> int:
+    """Download every run of each DAG's current plan that the store lacks and the remote holds."""
+    remote = _remote(args, required=True)
+    store = _store(args)
+    for path in args.dags:
+        runner = Runner(load_dag(path), store, remote=remote)
+        missing = runner.pull()
+        pulled = sum(node.from_remote for node in runner.plan.nodes)
+        local = len(runner.plan.nodes) - len(missing) - pulled
+        print(f"{path}: pulled {pulled} runs; {local} runs already in the store; "
+              f"{len(missing)} runs not on the remote")
+    print(f"pulled {remote.pulled.counts()} from {remote}")
+    _warn(remote.pulled.problems)
+    if remote.broken:
+        return _fail(f"pull from {remote} stopped: {remote.broken}; what arrived is kept, "
+                     "pull again for the rest")
+    return 1 if remote.pulled.problems else 0
+
+
 def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gloss", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -255,13 +315,19 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     store_opt = argparse.ArgumentParser(add_help=False)
     store_opt.add_argument("--store", default=default_store(),
                            help="artifact store (default: $GLOSS_STORE or ./artifacts)")
+    remote_opt = argparse.ArgumentParser(add_help=False)
+    remote_opt.add_argument("--remote", default=os.environ.get("GLOSS_REMOTE"),
+                            help="shared remote cache: a folder, file:///path or "
+                                 "s3://bucket/prefix (default: $GLOSS_REMOTE)")
 
     def dag_cmd(name: str, help_: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_, parents=[store_opt])
         p.add_argument("dag", help="DAG file, e.g. dags/smoke.yaml")
         return p
 
-    p = dag_cmd("run", "run a DAG (or the targets' part of it)")
+    p = sub.add_parser("run", help="run a DAG (or the targets' part of it)",
+                       parents=[store_opt, remote_opt])
+    p.add_argument("dag", help="DAG file, e.g. dags/smoke.yaml")
     p.add_argument("targets", nargs="*", help="stage instances to run (with what they need)")
     p.add_argument("--mesh", action="append", help="only this mesh (repeatable)")
     p.add_argument("--jobs", "-j", type=_slots, default=None,
@@ -319,13 +385,23 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
                    help="remove what is bad, so the next run redoes those runs")
     p.set_defaults(fn=cmd_verify)
 
+    p = sub.add_parser("push", help="upload the DAGs' finished runs to the remote cache",
+                       parents=[store_opt, remote_opt])
+    p.add_argument("dags", nargs="+", metavar="DAG", help="DAG files, e.g. dags/smoke.yaml")
+    p.set_defaults(fn=cmd_push)
+    p = sub.add_parser("pull", help="download the DAGs' runs from the remote cache",
+                       parents=[store_opt, remote_opt])
+    p.add_argument("dags", nargs="+", metavar="DAG", help="DAG files, e.g. dags/smoke.yaml")
+    p.set_defaults(fn=cmd_pull)
+
     if plugins:
         for ep in entry_points(group="gloss.commands"):
             ep.load()(sub, store_opt)
     return parser
 
 
-BUILTIN = {"run", "status", "explain", "lineage", "gc", "pin", "unpin", "pins", "verify"}
+BUILTIN = {"run", "status", "explain", "lineage", "gc", "pin", "unpin", "pins", "verify",
+           "push", "pull"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -335,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
-    except (DagError, PlanError, SlotSettingError) as exc:
+    except (DagError, PlanError, SlotSettingError, RemoteError) as exc:
         return _fail(str(exc))
     except LookupError as exc:
         return _fail(str(exc))

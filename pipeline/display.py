@@ -123,8 +123,8 @@ def _failure_lines(summary: Summary) -> list[str]:
 
 
 class PlainDisplay:
-    """One line per executed or failed run, a progress line every `every` seconds, and why runs
-    wait for CPU slots when they do."""
+    """One line per executed, failed or remote-restored run, a progress line every `every`
+    seconds, and why runs wait for CPU slots when they do."""
 
     def __init__(self, slots: int = 1, every: float = 10.0, stream=None):
         self.stream = stream or sys.stderr
@@ -147,6 +147,8 @@ class PlainDisplay:
         self.eta.done(node)
         if node.state == "ran":
             self._print(f"[{self.count}/{self.total}] ran {node.id} in {node.seconds:.1f}s")
+        elif node.state == "restored" and node.from_remote:
+            self._print(f"[{self.count}/{self.total}] restored {node.id} from remote")
         elif node.state == "failed":
             self._print(f"[{self.count}/{self.total}] FAILED {node.id}: {node.error}")
 

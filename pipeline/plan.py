@@ -39,6 +39,7 @@ class Node:
     fields: dict[str, Any] | None = None
     outputs: dict[str, dict] | None = None
     state: str = "pending"  # pending | restored | ran | failed | skipped | not_run
+    from_remote: bool = False  # restored from the remote cache, not from the local store
     error: str | None = None
     log: str = ""
     seconds: float = 0.0

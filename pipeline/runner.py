@@ -1,8 +1,9 @@
 """The driver: decides what is cached, submits the rest to an executor, records the results.
 
 Scheduling is topological (graphlib) and dynamic: a run is keyed as soon as its inputs are
-known, restored in the driver when its key is in the store (one stat per output file), and
-submitted otherwise. Executors return only output records (digests); artifacts never travel.
+known, restored in the driver when its key is in the store (one stat per output file), else
+restored from the remote cache when one is given and holds it (`remote.py`), and submitted
+otherwise. Executors return only output records (digests); artifacts never travel.
 
 CPU slots: a run takes min(its stage's cpus, the executor's slots (--jobs), the machine's slots)
 from this process's budget and, for executors on this machine, the same number from the
@@ -20,7 +21,7 @@ from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .dag import Dag
 from .display import Display, QuietDisplay
@@ -31,6 +32,9 @@ from .slots import SlotGrant, SlotTable
 from .store import Store
 from .worker import RunResult, RunSpec, read_progress
 
+if TYPE_CHECKING:
+    from .remote import Remote
+
 POLL_S = 0.5  # how often the driver looks at finished runs, progress and free machine slots
 
 
@@ -38,6 +42,7 @@ POLL_S = 0.5  # how often the driver looks at finished runs, progress and free m
 class Summary:
     ran: int = 0
     restored: int = 0
+    from_remote: int = 0  # of the restored, those that came from the remote cache
     failed: int = 0
     skipped: int = 0
     not_run: int = 0
@@ -55,6 +60,8 @@ class Summary:
             extra += f" skipped={self.skipped}"
         if self.not_run:
             extra += f" not_run={self.not_run}"
+        if self.from_remote:
+            extra += f" from_remote={self.from_remote}"
         return (f"ran={self.ran} restored={self.restored} failed={self.failed}{extra} "
                 f"seconds={self.seconds:.2f}")
 
@@ -71,11 +78,13 @@ class Runner:
                  targets: list[str] | None = None, meshes: list[str] | None = None,
                  force: Iterable[str] = (), keep_going: bool | None = None,
                  display: Display | None = None, echo_log: bool = False,
-                 pinned: bool = False, machine: SlotTable | None = None):
+                 pinned: bool = False, machine: SlotTable | None = None,
+                 remote: Remote | None = None):
         """`machine`: the machine's slot table for an executor on this machine (default: the
-        one $GLOSS_MACHINE_SLOTS and $GLOSS_SLOT_DIR name, opened when the run starts)."""
+        one $GLOSS_MACHINE_SLOTS and $GLOSS_SLOT_DIR name, opened when the run starts).
+        `remote`: a read-through cache that runs missing from the store are restored from."""
         self.dag, self.store, self.executor = dag, store, executor
-        self.machine = machine
+        self.machine, self.remote = machine, remote
         self.plan: Plan = build_plan(dag, targets, meshes)
         self.force = set(force)
         unknown = self.force - set(dag.instances)
@@ -91,13 +100,17 @@ class Runner:
     # --- shared resolution ---------------------------------------------------------------
     def _restore(self, node: Node, discard: bool = True) -> bool:
         """Key the node and restore it from the store if possible (a corrupted output is
-        removed, unless `discard` is False)."""
+        removed, unless `discard` is False: inspection only reads), else from the remote
+        cache, before the run is left to compute."""
         if not self.keys.key(node):
             return False
         if node.instance.name in self.force:
             return False
         cached = self.state["nodes"].get(node.id)
         outputs = self.store.valid_outputs(node.key, cached, discard=discard)
+        if outputs is None and discard and self.remote is not None:
+            outputs = self.remote.restore(self.store, node.key)
+            node.from_remote = outputs is not None
         if outputs is None:
             return False
         node.outputs = outputs
@@ -163,6 +176,19 @@ class Runner:
                 return [f"{target} will run:"] + [f"  {r}" for r in st.reasons]
         raise ValueError(f"{target} is not part of this DAG's plan; check the stage name and "
                          "--mesh")
+
+    # --- pull ----------------------------------------------------------------------------
+    def pull(self) -> list[Node]:
+        """Restore every run of the plan from the store, or else from the remote, in plan
+        order (a run's key needs its inputs' digests), and record them as the DAG's latest runs,
+        view links included. Returns the runs left without outputs: not on the remote, or
+        downstream of one that is not."""
+        assert self.remote is not None, "Runner.pull needs a remote"
+        missing = [node for node in self.plan.nodes
+                   if any(d.outputs is None for d in node.upstream()) or not self._restore(node)]
+        self._save_state()
+        self.store.stat_cache.save()
+        return missing
 
     # --- run -----------------------------------------------------------------------------
     def run(self) -> Summary:
@@ -304,6 +330,7 @@ class Runner:
         for node in self.plan.nodes:
             summary.ran += node.state == "ran"
             summary.restored += node.state == "restored"
+            summary.from_remote += node.state == "restored" and node.from_remote
             summary.failed += node.state == "failed"
             summary.skipped += node.state == "skipped"
             summary.not_run += node.state == "not_run"

@@ -208,6 +208,46 @@ class Store:
             os.replace(path, blob)
         return digest
 
+    def has_blob(self, digest: str) -> bool:
+        """Whether blob `digest` is in the store with that content (rehashed: a restore from a
+        remote trusts only what it has checked)."""
+        blob = self.blob_path(digest)
+        return blob.is_file() and digest_file(blob) == digest
+
+    def add_blob(self, path: Path, digest: str) -> bool:
+        """Publish the file at `path` (under this store's tmp/) as blob `digest` if its content
+        has that digest; otherwise delete it and return False. The check comes before the blob
+        is visible, so a truncated or corrupt download is never published."""
+        if digest_file(path) != digest:
+            path.unlink()
+            return False
+        blob = self.blob_path(digest)
+        blob.parent.mkdir(parents=True, exist_ok=True)
+        path.chmod(0o444)
+        os.replace(path, blob)
+        return True
+
+    def link_output(self, record: dict) -> dict:
+        """Lay out an output under outputs/ from blobs already in the store (an output restored
+        from a remote): each of its files that is not its blob is linked (or copied) from it by
+        temp file + rename, so a file present is always whole. Returns the record with this
+        store's stat fields."""
+        base = self.output_path(record)
+        if record["kind"] == "dir":
+            base.mkdir(parents=True, exist_ok=True)  # an empty folder output has no files
+        files = []
+        for rel, digest, *_ in record["files"]:
+            path = base / rel if rel else base
+            blob = self.blob_path(digest)
+            if not (path.is_file() and os.path.samefile(path, blob)):
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+                self._link_or_copy(blob, tmp)
+                os.replace(tmp, path)
+            st = path.stat()
+            files.append([rel, digest, st.st_size, st.st_mtime_ns, st.st_ino])
+        return {**record, "files": files}
+
     def publish_outputs(self, outdir: Path, declared: dict[str, str]) -> dict[str, dict]:
         """Move the declared outputs written in `outdir` into the store; return their records."""
         records: dict[str, dict] = {}
