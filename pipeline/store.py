@@ -401,8 +401,8 @@ class Store:
         now = time.time()
         for path in sorted((self.root / "tmp").glob("*")):
             key = path.name.split(".")[0]
-            lock = self.root / "locks" / f"{key}.lock"
-            if not lock.exists() and now - path.stat().st_mtime > 3600:
+            lock = self.lock(key)  # a killed run's lock stays behind: its dead holder holds none
+            if (not lock.path.exists() or lock.is_stale()) and now - path.stat().st_mtime > 3600:
                 remove(path, "other")
         views = self.root / "views"
         if views.is_dir():

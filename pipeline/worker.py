@@ -243,6 +243,10 @@ def _run(spec: RunSpec, store: Store) -> RunResult:
     records = store.publish_outputs(outdir, stage.outputs)
     logger.info("published %d outputs in %.2f s", len(records), seconds)
     handler.close()
+    # The work folder goes before the manifest is written: a run killed after its manifest is
+    # restored, never started again, so nothing else would remove a folder left in tmp/.
+    _remove_emptied(outdir)
+    store.progress_path(spec.key).unlink(missing_ok=True)
     manifest = {
         "schema": SCHEMA, "key": spec.key, "stage": stage.name, "instance": spec.instance,
         "dag": spec.dag, "mesh": spec.mesh.id if spec.mesh else None,
@@ -259,8 +263,6 @@ def _run(spec: RunSpec, store: Store) -> RunResult:
         store.set_pin(spec.key, f"made outside a DAG run by {spec.instance}")
     if scratch.exists():
         shutil.rmtree(scratch, ignore_errors=True)
-    _remove_emptied(outdir)
-    store.progress_path(spec.key).unlink(missing_ok=True)
     return RunResult(spec.key, records, computed=True, seconds=seconds, log=str(log_path),
                      manifest_mtime_ns=mtime)
 

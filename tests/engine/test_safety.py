@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -38,6 +39,54 @@ def test_killed_stage_leaves_no_manifest_and_next_run_recomputes(env):
     assert len(_manifests(env.store, "steps")) == 1
     assert not left[0].exists()  # the next attempt of the same key removed it
     assert list((env.store.root / "tmp").iterdir()) == []
+
+
+DIE_AFTER_MANIFEST = """
+import os, sys
+from pipeline import store
+write = store.Store.write_manifest
+
+def write_manifest(self, manifest):
+    mtime = write(self, manifest)
+    if manifest["stage"] == "steps":
+        os._exit(9)  # dies as under SIGKILL, right after the manifest is in place
+    return mtime
+
+store.Store.write_manifest = write_manifest
+from pipeline.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_run_killed_right_after_its_manifest_leaves_nothing_in_tmp(env):
+    # Such a run is restored from then on, never started again: a work folder it left in tmp/
+    # would stay for good (seen while writing bench/killfuzz.py, whose kills rarely land there).
+    env.write(STEPS)
+    (env.root / "die.py").write_text(DIE_AFTER_MANIFEST)
+    argv, full_env = env.command("run", "dag.yaml", "--executor", "inline")
+    proc = subprocess.run([argv[0], str(env.root / "die.py"), *argv[3:]], env=full_env,
+                          cwd=env.root, capture_output=True, text=True)
+    assert proc.returncode == 9, proc.stderr
+    assert len(_manifests(env.store, "steps")) == 1
+    tmp = env.store.root / "tmp"
+    assert list(tmp.iterdir()) == []
+    assert "ran=0 restored=2 failed=0" in env.gloss("run", "dag.yaml", check=True).stdout
+    assert list(tmp.iterdir()) == []
+
+
+def test_gc_removes_an_old_work_folder_whose_killed_run_left_its_lock(env):
+    env.write(STEPS)
+    env.gloss("run", "dag.yaml", "--executor", "inline", env={"GLOSS_TEST_KILL_AT": "4"})
+    (left,) = [p for p in (env.store.root / "tmp").iterdir() if p.is_dir()]
+    assert (env.store.root / "locks" / f"{left.name.split('.')[0]}.lock").exists()
+    env.write(STEPS.replace("steps: 10", "steps: 12"))  # the killed run's key never runs again
+    env.gloss("run", "dag.yaml", "--executor", "inline", check=True)
+    env.gloss("gc", check=True)
+    assert left.exists()  # younger than an hour: kept
+    old = time.time() - 7200
+    os.utime(left, (old, old))
+    env.gloss("gc", check=True)
+    assert not left.exists()  # its lock's holder is dead: nobody can be using it
 
 
 def test_killed_worker_in_pool_is_reported_with_log_and_nothing_published(env):
