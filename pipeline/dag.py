@@ -266,6 +266,7 @@ def _load_meshes(lines: _Lines, raw: Any, base: Path) -> tuple[list[MeshEntry], 
         raise lines.error(("meshes",), "meshes must be a non-empty list of {id, path | glob | "
                           "generate} entries")
     meshes: list[MeshEntry] = []
+    seen: set[str] = set()
     params: dict[str, dict] = {}
     for i, entry in enumerate(raw):
         where = ("meshes", i)
@@ -311,9 +312,10 @@ def _load_meshes(lines: _Lines, raw: Any, base: Path) -> tuple[list[MeshEntry], 
             if not ID_RE.match(mesh.id):
                 raise lines.error(where, f"mesh id {mesh.id!r} must be letters, digits, '_', "
                                   "'-', '.'")
-            if any(m.id == mesh.id for m in meshes):
+            if mesh.id in seen:
                 raise lines.error(where, f"duplicate mesh id {mesh.id!r}; give each entry a "
                                   "distinct id")
+            seen.add(mesh.id)
             meshes.append(mesh)
             if overrides:
                 params[mesh.id] = overrides

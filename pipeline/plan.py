@@ -12,6 +12,7 @@ upstream re-run whose output is byte-identical changes no downstream key (early 
 
 from __future__ import annotations
 
+import functools
 import graphlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,7 @@ from .stage import MeshSource, path_fields
 from .store import SCHEMA, Store
 
 
+@functools.lru_cache(maxsize=1 << 16)  # pure; instances of one stage share their seeds
 def derive_seed(dag_seed: int, mesh_id: str, stage_name: str) -> int:
     return int(digest_bytes(f"{dag_seed}:{mesh_id}:{stage_name}".encode())[:15], 16)
 
@@ -95,13 +97,18 @@ def build_plan(dag: Dag, targets: list[str] | None = None, meshes: list[str] | N
             raise PlanError(f"no mesh {m!r} in {dag.path.name}; {suggest(m, dag.mesh_ids)}"
                             f"meshes: {', '.join(dag.mesh_ids[:20])}")
     nodes: dict[str, Node] = {}
+    mesh_sets: dict[str, set[str]] = {}  # instance -> the meshes it runs for (fast membership)
 
     def get(instance: str, mesh_id: str | None) -> Node | None:
         inst = dag.instances[instance]
         if inst.stage.scope == "all_meshes":
             mesh_id = None
-        elif mesh_id not in dag.instance_meshes(instance):
-            return None
+        else:
+            runs_for = mesh_sets.get(instance)
+            if runs_for is None:
+                runs_for = mesh_sets[instance] = set(dag.instance_meshes(instance))
+            if mesh_id not in runs_for:
+                return None
         node_id = f"{instance}@{mesh_id or '*'}"
         if node_id in nodes:
             return nodes[node_id]

@@ -195,9 +195,6 @@ class Runner:
         assert self.executor is not None, "Runner.run needs an executor"
         start = time.time()
         summary = Summary(nodes=self.plan.nodes)
-        graph = {n: set(n.upstream()) for n in self.plan.nodes}
-        sorter = graphlib.TopologicalSorter(graph)
-        sorter.prepare()
         queue: deque[Node] = deque()
         running: dict[Future, list[Node]] = {}
         by_key: dict[str, Future] = {}
@@ -234,6 +231,18 @@ class Runner:
                     last_save = time.monotonic()
 
         try:
+            # First restore, in plan (topological) order, every run whose upstream runs are all
+            # restored: on a re-run that is most of them, and they need no scheduling. What
+            # is left is scheduled as before, with its restored upstream runs done already.
+            left: list[Node] = []
+            for node in self.plan.nodes:
+                if all(d.state == "restored" for d in node.upstream()) and self._restore(node):
+                    self.display.node_done(node)
+                else:
+                    left.append(node)
+            sorter = graphlib.TopologicalSorter(
+                {n: {d for d in n.upstream() if d.state != "restored"} for n in left})
+            sorter.prepare()
             while sorter.is_active():
                 for node in sorter.get_ready():
                     if stopping:
