@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -51,7 +53,8 @@ if TYPE_CHECKING:
 CHANNELS = ("albedo", "material")
 
 
-class ReferencePool(NamedTuple):
+@dataclass(frozen=True)
+class ReferencePool:
     """A brush ready for reference selection (descriptors and colours computed once).
 
     brush    : the brush
@@ -59,7 +62,6 @@ class ReferencePool(NamedTuple):
     features : descriptors of all brush patches
     colours  : (N, 3) float64 mean known colour of each patch in that channel
     describe : the descriptor used (targets are described the same way)
-    prior    : the patches as sources of the geometry prior (for models that take one)
     """
 
     brush: Brush
@@ -67,7 +69,14 @@ class ReferencePool(NamedTuple):
     features: Features
     colours: np.ndarray
     describe: Descriptor
-    prior: PriorSources
+
+    @cached_property
+    def prior(self) -> PriorSources:
+        """The patches as sources of the geometry prior, made on first use (only models that
+        take a prior need them)."""
+        b = self.brush
+        colour = b.albedo if self.channel == "albedo" else b.material
+        return prior_sources(colour, b.known, b.normals, b.coverage)
 
 
 class BatchOutput(NamedTuple):
@@ -107,7 +116,6 @@ def reference_pool(
         describe(brush.normals, brush.coverage),
         mean_known_colours(colour, brush.known),
         describe,
-        prior_sources(colour, brush.known, brush.normals, brush.coverage),
     )
 
 
@@ -150,8 +158,9 @@ def inpaint_batch(
     # 1. Targets from the texture as far as it is known.
     targets = render_patches(mesh, caster, cameras, texture, known)
     # 2. References for these targets: geometry by NNFM, colour by the targets' known albedo.
+    described = pool.describe(targets.normals, targets.coverage)
     chosen = select_references(
-        pool.describe(targets.normals, targets.coverage),
+        described,
         pool.features,
         references,
         mean_known_colours(targets.albedo, targets.known),
@@ -166,8 +175,9 @@ def inpaint_batch(
     fields = ("albedo", "known", "coverage", "normals", "positions")
     prior = {}
     if k := model.config.geometry_prior:  # targets' holes show the brush's nearest geometry
-        colour, weight = geometry_prior(normal_statistics(targets.normals, targets.coverage),
-                                        pool.prior, k)
+        same = pool.describe is normal_statistics  # the prior's descriptor, at its grid
+        features = described if same else normal_statistics(targets.normals, targets.coverage)
+        colour, weight = geometry_prior(features, pool.prior, k)
         rest = (len(chosen), *weight.shape[1:])
         prior = {"prior": torch_nchw(np.concatenate([colour, np.zeros((*rest, 3))])),
                  "prior_weight": torch_nchw(np.concatenate([weight, np.zeros(rest)]))}

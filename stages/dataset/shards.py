@@ -39,6 +39,7 @@ import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +119,19 @@ class ViewPatches:
     positions: np.ndarray
     reference: np.ndarray
     metas: list[dict]
+
+    @cached_property
+    def descriptors(self) -> np.ndarray:
+        """(N, 13) `geometry_descriptors` of the patches, computed once."""
+        return geometry_descriptors(self.normals, self.coverage)
+
+    def apart(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), N) bool: patch j does not overlap patch rows[i] (their surface points lie
+        farther apart than the two footprints' half-widths)."""
+        points = np.array([m["point"] for m in self.metas], dtype=np.float64)
+        half = np.array([m["distance"] * np.tan(m["fov"] / 2) for m in self.metas])
+        gap = np.linalg.norm(points[rows][:, None] - points[None], axis=2)
+        return gap > half[rows][:, None] + half[None]
 
 
 class PatchShards:
@@ -272,12 +286,8 @@ def pick_patches(view: ViewPatches, rng: np.random.Generator, size: int,
 
 def prior_allowed(view: ViewPatches, picks: np.ndarray) -> np.ndarray:
     """(len(picks), N) bool: the view's patches each picked patch may take its geometry prior
-    from: not one of the batch, and not overlapping it (centres farther apart than the two
-    footprints' half-widths)."""
-    points = np.array([m["point"] for m in view.metas], dtype=np.float64)
-    half = np.array([m["distance"] * np.tan(m["fov"] / 2) for m in view.metas])
-    gap = np.linalg.norm(points[picks][:, None] - points[None], axis=2)
-    allowed = gap > half[picks][:, None] + half[None]
+    from: not one of the batch, and not overlapping it."""
+    allowed = view.apart(picks)
     allowed[:, picks] = False
     return allowed
 
@@ -292,17 +302,12 @@ def torch_nchw(a: np.ndarray):
 
 def geometry_picks(view: ViewPatches, rng: np.random.Generator, size: int) -> np.ndarray:
     """An anchor patch at random and the `size - 1` patches nearest to it by
-    `geometry_descriptors` among those whose centres lie farther from the anchor's than twice
-    its footprint's half-width (no overlap, as a completion's references and targets); random
-    patches make up the rest when too few are left. Sorted indices."""
+    `geometry_descriptors` among those that do not overlap it (as a completion's references and
+    targets); random patches make up the rest when too few are left. Sorted indices."""
     count = len(view.metas)
     anchor = int(rng.integers(count))
-    points = np.array([m["point"] for m in view.metas], dtype=np.float64)
-    meta = view.metas[anchor]
-    half = meta["distance"] * np.tan(meta["fov"] / 2)
-    apart = np.linalg.norm(points - points[anchor], axis=1) > 2 * half
-    descriptors = geometry_descriptors(view.normals, view.coverage)
-    distance = np.linalg.norm(descriptors - descriptors[anchor], axis=1)
+    apart = view.apart(np.array([anchor]))[0]
+    distance = np.linalg.norm(view.descriptors - view.descriptors[anchor], axis=1)
     order = [int(i) for i in np.argsort(distance, kind="stable") if apart[i]][: size - 1]
     rest = np.setdiff1d(np.arange(count), [anchor, *order])
     need = size - 1 - len(order)

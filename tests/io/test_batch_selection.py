@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.dataset.shards import ViewPatches, geometry_descriptors, geometry_picks, pick_patches
+from stages.dataset.shards import (
+    ViewPatches,
+    geometry_descriptors,
+    geometry_picks,
+    pick_patches,
+    prior_allowed,
+)
 
 SIDE = 32
 
@@ -80,3 +86,11 @@ def test_a_small_view_fills_the_batch_and_a_bad_selection_is_named():
     assert len(picks) == 5 and set(picks.tolist()) <= {0, 1, 2}
     with pytest.raises(ValueError, match=r"unknown batch selection 'nearest'.*random"):
         pick_patches(view, np.random.default_rng(0), 4, "nearest")
+
+
+def test_the_prior_of_a_batch_never_comes_from_the_batch_or_an_overlapping_patch():
+    points = np.array([[0.0, 0, 0], [0.1, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])
+    view = _view(["fine"] * 5, points)  # half-widths 0.064: patches 0 and 1 overlap
+    allowed = prior_allowed(view, np.array([0, 3]))
+    np.testing.assert_array_equal(allowed, [[False, False, True, False, True],
+                                            [False, True, True, False, True]])
