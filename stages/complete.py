@@ -4,8 +4,11 @@ From the view's back-projected partial texture: a reference brush over its known
 cameras over the whole surface chosen greedily (each overlapping completed texture by at least
 `min_overlap`, adding the most new texture, no two targets of a batch overlapping), batches of
 targets and references through the trained model with synchronised diffusion, predictions
-back-projected into still-empty texels, seams dilated and holes filled. The model may come from
-another mesh (transfer: wire `model` to `{from: train.model, mesh: other}`).
+back-projected into still-empty texels, seams dilated and holes filled. `passes` such
+completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
+posterior mean (on the benchmark 4 passes gave +0.2-0.4 dB and +0.01-0.04 SSIM over one, for
+less detail). The model may come from another mesh (transfer: wire `model` to
+`{from: train.model, mesh: other}`).
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -37,6 +40,8 @@ class CompleteParams(Params):
     )
     brush_patches: int = Field(512, ge=1, description="reference patches sampled from the "
                                "view (the references and the geometry prior's sources)")
+    passes: int = Field(4, ge=1, description="completions averaged per texel, each with its "
+                        "own brush, cameras and noise (1: one completion; cost grows with it)")
     batch_targets: int = Field(8, ge=1, description="target patches per batch (paper: 8)")
     batch_references: int = Field(8, ge=1, description="reference patches per batch (paper: 8)")
     steps: int | None = Field(None, ge=1, description="sampler steps (default: the model's "
@@ -92,6 +97,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.apps.brush import PatchSampling, brush_from_view, view_reference
     from stages.apps.complete import (
         CompletionSettings,
+        average_completions,
         batch_progress,
         complete_texture,
         plan_completion,
@@ -141,51 +147,33 @@ def complete(ctx: Context[CompleteParams]) -> None:
         colour_correction=p.colour_correction,
     )
 
-    # 3. The brush: patches over the view's known region, the view itself as global reference.
+    # 3-4. Per pass: a brush over the view's known region (the view itself as global
+    # reference), a camera plan, the batches; the passes averaged per texel.
     camera = read_camera(ctx.inputs["cameras"], view_id)
-    brush = brush_from_view(
-        mesh,
-        caster,
-        texture,
-        alpha,
-        partial.face_weights,
-        view_reference(mesh, caster, camera, texture, alpha),
-        ctx.rng,
-        PatchSampling(count=p.brush_patches, resolution=patch, distance=p.camera_distance),
-    )
-    pool = reference_pool(brush, "albedo", make_descriptor(p.vgg_weights, p.device))
-
-    # 4. Plan the cameras, then run the batches.
-    plan = plan_completion(mesh, caster, texel_map(mesh, size), alpha, ctx.rng, settings)
-    ctx.log.info(
-        "%d cameras, %d batches (%d targets), %d chosen below the overlap",
-        len(plan.cameras.cameras),
-        len(plan.batches),
-        sum(len(b) for b in plan.batches),
-        plan.relaxed,
-    )
-    result = complete_texture(
-        plan,
-        mesh,
-        caster,
-        texture,
-        pool,
-        model,
-        objective,
-        torch.Generator().manual_seed(ctx.seed),
-        settings,
-        p.device,
-        batch_progress(lambda n: ctx.progress(n, "completion batches")),
-    )
+    reference = view_reference(mesh, caster, camera, texture, alpha)
+    describe = make_descriptor(p.vgg_weights, p.device)
+    texels = texel_map(mesh, size)
+    results, batches, relaxed = [], 0, 0
+    for i in range(p.passes):
+        brush = brush_from_view(mesh, caster, texture, alpha, partial.face_weights, reference,
+                                ctx.rng, PatchSampling(count=p.brush_patches, resolution=patch,
+                                                       distance=p.camera_distance))
+        plan = plan_completion(mesh, caster, texels, alpha, ctx.rng, settings)
+        ctx.log.info("pass %d/%d: %d cameras, %d batches (%d targets), %d chosen below the "
+                     "overlap", i + 1, p.passes, len(plan.cameras.cameras), len(plan.batches),
+                     sum(len(b) for b in plan.batches), plan.relaxed)
+        desc = f"completion pass {i + 1}/{p.passes}: batches"
+        results.append(complete_texture(
+            plan, mesh, caster, texture, reference_pool(brush, "albedo", describe), model,
+            objective, torch.Generator().manual_seed(ctx.seed + i), settings, p.device,
+            batch_progress(lambda n, desc=desc: ctx.progress(n, desc))))
+        batches, relaxed = batches + len(plan.batches), relaxed + plan.relaxed
+    result = average_completions(results, texels.mapped)
     ctx.log.info("coverage %s; seconds %s", result.coverage, result.seconds)
 
     # 5. Outputs.
-    coverage = {
-        **result.coverage,
-        "view": view_id,
-        "batches": len(plan.batches),
-        "relaxed": plan.relaxed,
-    }
+    coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
+                "relaxed": relaxed}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

@@ -13,6 +13,10 @@
 3. Seal (`seal_texture`): seams dilated by a few texels, remaining holes filled from the nearest
    filled texel. A coverage report counts texels by source: known, model, dilation, hole fill,
    empty (fractions of the UV-mapped texels).
+4. Average (`average_completions`, optional): several completions of one partial texture, each
+   with its own brush, plan and noise, averaged per texel. Each completion is a posterior mean
+   given one placement of cameras and references; their average is closer to the posterior mean
+   given the partial texture alone (lower error, less detail).
 
 The texture may be of any resolution (`resample_partial` brings the partial texture to it), and
 of any 3-channel quantity: albedo, or packed PBR material completed with a material brush.
@@ -21,7 +25,7 @@ of any 3-channel quantity: albedo, or packed PBR material completed with a mater
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -278,6 +282,35 @@ def complete_texture(
         coverage_report(sealed.source, mapped),
         seconds,
     )
+
+
+def average_completions(results: Sequence[CompletionResult],
+                        mapped: np.ndarray) -> CompletionResult:
+    """Completions of one partial texture (step 4 of the module docstring) as one.
+
+    results : completions of the same plan's texture size and known texels
+    mapped  : (T, T) bool UV-mapped texels (the coverage report's region)
+    returns : the per-texel mean over the completions that gave the texel a value (known
+              texels, the same in each, unchanged; elsewhere the first completion's); alpha
+              where any did; a texel's source is the most informed any completion gave it
+              (known, then model, dilation, hole fill); the seconds summed
+    """
+    if not results:
+        raise ValueError("average_completions needs at least one completion, got none")
+    shapes = {r.texture.shape for r in results}
+    if len(shapes) > 1:
+        raise ValueError(f"completions differ in texture size ({sorted(shapes)}): complete "
+                         "every one at one texture_size")
+    alpha = np.stack([r.alpha for r in results])  # (n, T, T)
+    total = sum(r.texture.astype(np.float64) * r.alpha[..., None] for r in results)
+    count = alpha.sum(axis=0)[..., None]
+    texture = np.where(count > 0, total / np.maximum(count, 1.0), results[0].texture)
+    rank = np.array([0, 4, 3, 2, 1], dtype=np.uint8)  # by source code: EMPTY .. HOLE_FILL
+    best = rank[np.stack([r.source for r in results])].max(axis=0)
+    source = np.argsort(rank)[best].astype(np.uint8)
+    seconds = {phase: sum(r.seconds[phase] for r in results) for phase in results[0].seconds}
+    return CompletionResult(texture.astype(np.float32), alpha.max(axis=0), source,
+                            coverage_report(source, mapped), seconds)
 
 
 def seal_texture(

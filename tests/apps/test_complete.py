@@ -14,7 +14,9 @@ from stages.apps.complete import (
     HOLE_FILL,
     KNOWN,
     MODEL,
+    CompletionResult,
     CompletionSettings,
+    average_completions,
     batch_progress,
     complete_texture,
     coverage_report,
@@ -154,3 +156,36 @@ def test_completion_settings_are_checked():
         CompletionSettings(batch_targets=0)
     with pytest.raises(ValueError, match="min_overlap and min_new_fraction are fractions"):
         CompletionSettings(min_overlap=1.5)
+
+
+def _result(texture, alpha, source, seconds):
+    return CompletionResult(np.asarray(texture, np.float32), np.asarray(alpha, np.float32),
+                            np.asarray(source, np.uint8), {}, {"render": seconds})
+
+
+def test_average_completions_means_values_keeps_known_and_ranks_sources():
+    known = np.array([[1.0, 1.0], [1.0, 1.0]])[..., None] * [0.2, 0.4, 0.6]
+    a = _result(np.where([[[1], [0]], [[0], [0]]], known, 0.1), [[1, 1], [1, 0]],
+                [[KNOWN, MODEL], [HOLE_FILL, EMPTY]], 1.0)
+    b = _result(np.where([[[1], [0]], [[0], [0]]], known, 0.5), [[1, 1], [1, 1]],
+                [[KNOWN, DILATION], [MODEL, DILATION]], 2.0)
+    mapped = np.ones((2, 2), bool)
+    out = average_completions([a, b], mapped)
+    np.testing.assert_array_equal(out.texture[0, 0], known[0, 0].astype(np.float32))
+    np.testing.assert_allclose(out.texture[0, 1], 0.3, atol=1e-6)  # mean of 0.1 and 0.5
+    np.testing.assert_allclose(out.texture[1, 1], 0.5, atol=1e-6)  # only b has a value
+    np.testing.assert_array_equal(out.alpha, 1.0)
+    np.testing.assert_array_equal(out.source, [[KNOWN, MODEL], [MODEL, DILATION]])
+    assert out.coverage == {"known": 0.25, "model": 0.5, "dilation": 0.25, "hole_fill": 0.0,
+                            "empty": 0.0, "texels": 4.0}
+    assert out.seconds == {"render": 3.0}
+    assert average_completions([a], mapped).texture.tobytes() == a.texture.tobytes()
+
+
+def test_average_completions_refuses_nothing_and_mixed_sizes():
+    one = _result(np.zeros((2, 2, 3)), np.ones((2, 2)), np.full((2, 2), MODEL), 0.0)
+    big = _result(np.zeros((4, 4, 3)), np.ones((4, 4)), np.full((4, 4), MODEL), 0.0)
+    with pytest.raises(ValueError, match="at least one completion"):
+        average_completions([], np.ones((2, 2), bool))
+    with pytest.raises(ValueError, match="one texture_size"):
+        average_completions([one, big], np.ones((2, 2), bool))

@@ -52,12 +52,27 @@ def test_complete_writes_a_full_texture_and_a_preview(completed, upstream):
     fractions = cov["known"] + cov["model"] + cov["dilation"] + cov["hole_fill"] + cov["empty"]
     assert fractions == pytest.approx(1.0) and cov["empty"] == 0.0
     assert cov["model"] > 0.5 and cov["view"] == "view-0002" and cov["relaxed"] == 0
+    assert cov["passes"] == 4 and cov["batches"] >= 4
     from stages.apps.coverage import texel_map
 
     mapped = texel_map(mesh, SIZE).mapped
     assert texture.alpha[mapped].min() == 1.0
     preview = read_image(completed["preview"])
     assert preview.shape[0] > 256 and preview.shape[1] >= 3 * 256
+
+
+def test_complete_passes_average_only_what_the_model_made(completed, upstream,
+                                                          tiny_model_folder, tmp_path):
+    inputs, mesh = upstream
+    params = CompleteParams(brush_patches=16, passes=1, **FAST)
+    one = read_texture_folder(_run(complete, params, {**inputs, "model": tiny_model_folder},
+                                   tmp_path, "one")["texture"])
+    four = read_texture_folder(completed["texture"])
+    known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
+                       srgb=False)[..., 0] > 0.5
+    assert one.coverage["passes"] == 1 and one.coverage["batches"] < four.coverage["batches"]
+    assert np.abs(one.albedo - four.albedo)[known].max() < 1e-4  # 16-bit PNG rounding
+    assert np.abs(one.albedo - four.albedo)[~known & (four.alpha > 0)].mean() > 1e-3
 
 
 def test_complete_at_another_texture_size(upstream, tiny_model_folder, tmp_path):
