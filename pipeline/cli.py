@@ -24,6 +24,7 @@ import json
 import os
 import re
 import sys
+import tempfile
 import time
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -44,11 +45,22 @@ def default_store() -> str:
     return os.environ.get("GLOSS_STORE", "artifacts")
 
 
-def _store(args: argparse.Namespace) -> Store:
+def _store(args: argparse.Namespace, write: bool = False) -> Store:
+    """The store --store names; with `write` (run, pull) created if missing and checked
+    writable (a probe file made and removed), so a store that cannot be written fails before
+    any stage runs."""
     path = Path(args.store)
     if path.exists() and not path.is_dir():
         raise LookupError(f"--store {args.store} is a file, not a store folder: name a folder "
                           "(it is created if missing) with --store or $GLOSS_STORE")
+    if write:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+            tempfile.NamedTemporaryFile(dir=path, prefix=".gloss-probe-").close()
+        except OSError as exc:
+            raise LookupError(f"--store {args.store} cannot be written ({exc.strerror}): give "
+                              "a folder you can write with --store or $GLOSS_STORE, or fix its "
+                              "permissions") from None
     return Store(path)
 
 
@@ -87,7 +99,7 @@ def _fail(message: str, code: int = 2) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     dag = load_dag(args.dag)
-    store = _store(args)
+    store = _store(args, write=True)
     remote = _remote(args)
     if remote and not remote.holds_runs:
         _warn([f"remote {remote} holds no runs yet (nothing was pushed there): runs missing "
@@ -292,7 +304,7 @@ def cmd_push(args: argparse.Namespace) -> int:
 def cmd_pull(args: argparse.Namespace) -> int:
     """Download every run of each DAG's current plan that the store lacks and the remote holds."""
     remote = _remote(args, required=True)
-    store = _store(args)
+    store = _store(args, write=True)
     for path in args.dags:
         runner = Runner(load_dag(path), store, remote=remote)
         missing = runner.pull()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from pipeline.dag import DagError, load_dag
@@ -133,6 +135,29 @@ def test_a_store_that_is_a_file_is_refused_and_left_as_it_was(env):
                                    "--store or $GLOSS_STORE")
     assert store.read_text() == "keep me"
     assert env.gloss("status", "dag.yaml", store=store).returncode == 2
+
+
+def _unwritable(path: Path) -> bool:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        (path / ".probe").touch()
+    except OSError:
+        return True
+    (path / ".probe").unlink()
+    return False
+
+
+@pytest.mark.parametrize("folder", ["/sys/kernel/gloss-store", "/sys/kernel"])
+def test_an_unwritable_store_fails_before_any_stage(env, folder):
+    # chmod does not stop root, so the test uses sysfs, which nobody may write.
+    if not _unwritable(Path(folder)):
+        pytest.skip(f"{folder} is writable here")
+    proc = env.gloss("run", "dag.yaml", store=Path(folder))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith(f"gloss: error: --store {folder} cannot be written (")
+    assert proc.stderr.strip().endswith("give a folder you can write with --store or "
+                                        "$GLOSS_STORE, or fix its permissions")
+    assert "ran=" not in proc.stdout
 
 
 def test_a_stage_typo_lists_only_real_stages(env):
