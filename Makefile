@@ -5,11 +5,16 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.setup-stamp
+EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2
 
 .PHONY: setup demo test base-model
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml Makefile
+	@# pyrender draws offscreen through EGL: Mesa's software EGL where there is no GPU.
+	if ! ldconfig -p | grep -q 'libEGL_mesa.so.0'; then \
+	  if [ "$$(id -u)" = 0 ]; then apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; \
+	  else sudo apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; fi; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm]'

@@ -1,5 +1,6 @@
 """Rendering throughput: geometry buffers (R_g), texture renders (R_mat), UV rasterisation and
-back-projection (R_mat^-1) on spot, fish and a ~94k-face mesh (spot subdivided twice).
+back-projection (R_mat^-1) on spot, fish and a ~94k-face mesh (spot subdivided twice), and
+pyrender's lit render of fish (previews, turntables) at 256^2 and 512^2 beside Embree's.
 
 For each mesh and size (64^2, the default patch size, 256^2, 512^2) it times `render_gbuffer`
 from 8 local cameras (the paper's patch cameras, d = 0.25, fov 0.6: the surface fills the view,
@@ -30,6 +31,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from stages.geometry.backproject import backproject, texel_surface
 from stages.geometry.cameras import Camera
+from stages.geometry.lit import LitRenderer
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.sampling import sample_global_cameras, sample_local_cameras
@@ -154,6 +156,18 @@ def main() -> None:
             f"({len(texels.index)} texels), backproject 512^2 view -> {size}^2 "
             f"{statistics.median(bp):.1f} ms"
         )
+    # 3. Lit renders (pyrender, what previews and turntables show) beside Embree's G-buffer.
+    with LitRenderer(mesh, texture) as renderer:
+        for size in (256, 512):
+            cams = sample_global_cameras(8, rng, fov_y=math.radians(40), resolution=size)
+            lit = statistics.median(best_ms(lambda c=c: renderer.render(c), args.repeats, clock)
+                                    for c in cams)
+            gbuffer = statistics.median(best_ms(
+                lambda c=c: render_gbuffer(mesh, c, caster), args.repeats, clock) for c in cams)
+            results[f"fish_lit_{size}_ms"] = round(lit, 2)
+            results[f"fish_gbuffer_{size}_global_same_cams_ms"] = round(gbuffer, 2)
+            print(f"fish: pyrender lit {size}^2 {lit:.1f} ms (Embree G-buffer, same cameras, "
+                  f"{gbuffer:.1f} ms)")
     results["clock"] = args.clock
     results["note"] = f"median over 8 cameras of best of {args.repeats} runs; CPUs shared"
     print(json.dumps(results))

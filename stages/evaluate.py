@@ -168,8 +168,8 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
             frames):
     import numpy as np
 
-    from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif
-    from stages.geometry.preview import turntable
+    from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif, save_mp4
+    from stages.geometry.lit import turntable
     from stages.io.images import read_image
     from stages.metrics.ranking import BETTER, best_methods, verdict
 
@@ -209,6 +209,8 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     labels = ["partial", *textures] + (["ground truth"] if truth is not None else [])
     r.image(contact_sheet(tiles, labels, tile=256), "textures in UV space")
     r.heading("Turntable of the completed texture")
-    save_gif(folder / "turntable.gif", turntable(mesh, textures["gloss"], frames=frames))
-    r.image(folder / "turntable.gif", "lit turntable (gloss)")
+    spin = turntable(mesh, textures["gloss"], frames=frames)
+    save_gif(folder / "turntable.gif", spin)
+    save_mp4(folder / "turntable.mp4", spin)
+    r.image(folder / "turntable.mp4", "turntable (gloss), lit by pyrender; also turntable.gif")
     r.write(folder)

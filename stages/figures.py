@@ -282,6 +282,41 @@ def save_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: float =
     return _write_atomic(Path(path), buffer.getvalue())
 
 
+def save_mp4(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: float = 12.0) -> Path:
+    """An H.264 MP4 (yuv420p, plays in browsers and players) of display frames, through the
+    ffmpeg binary imageio-ffmpeg ships; written to a temporary name, then renamed.
+
+    frames : (H, W, 3) uint8 sRGB images of one size (odd sides are padded by one black pixel,
+             which H.264 in yuv420p needs)
+    """
+    import imageio_ffmpeg
+
+    if not frames:
+        raise ValueError("save_mp4 needs at least one frame")
+    images = [np.asarray(f, dtype=np.uint8) for f in frames]
+    if len({f.shape for f in images}) > 1 or images[0].ndim != 3 or images[0].shape[2] != 3:
+        raise ValueError(f"save_mp4 needs (H, W, 3) frames of one size, got "
+                         f"{sorted({f.shape for f in images})}")
+    h, w = images[0].shape[:2]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".mp4")
+    os.close(fd)
+    try:
+        writer = imageio_ffmpeg.write_frames(
+            temp, (w + w % 2, h + h % 2), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
+            macro_block_size=1, quality=8, ffmpeg_log_level="error")
+        writer.send(None)
+        for f in images:
+            writer.send(np.ascontiguousarray(np.pad(f, ((0, h % 2), (0, w % 2), (0, 0)))))
+        writer.close()
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+    return path
+
+
 @dataclass(frozen=True)
 class _Block:
     """One element of an HtmlReport, in order: its kind and its already-escaped HTML or data."""
@@ -319,8 +354,9 @@ class HtmlReport:
     def image(
         self, image: str | os.PathLike | np.ndarray, caption: str = "", kind: str | None = None
     ) -> None:
-        """A figure: an existing image file (copied at write time) or an array (anything
-        `to_display` accepts, with its `kind`; converted now and saved as PNG at write time)."""
+        """A figure: an existing image or MP4 file (copied at write time; a video plays in the
+        page) or an array (anything `to_display` accepts, with its `kind`; converted now and
+        saved as PNG at write time)."""
         if isinstance(image, np.ndarray):
             picture = to_display(image, kind)
             self._blocks.append(_Block("image", picture=picture, caption=str(caption)))
@@ -380,11 +416,11 @@ class HtmlReport:
             else:
                 name = stem + block.source.suffix.lower()
                 _copy_atomic(block.source, directory / name)
-            caption = html.escape(block.caption)
-            parts.append(
-                f'<figure><a href="{html.escape(name)}"><img src="{html.escape(name)}" '
-                f'alt="{caption}"></a><figcaption>{caption}</figcaption></figure>'
-            )
+            caption, link = html.escape(block.caption), html.escape(name)
+            shown = (f'<video src="{link}" controls loop autoplay muted playsinline></video>'
+                     if name.endswith(".mp4") else f'<img src="{link}" alt="{caption}">')
+            parts.append(f'<figure><a href="{link}">{shown}</a><figcaption>{caption}'
+                         "</figcaption></figure>")
         title = html.escape(self.title)
         page = (
             '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
@@ -398,7 +434,7 @@ class HtmlReport:
 _CSS = (
     "body{font-family:system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;"
     "color:#222}figure{display:inline-block;margin:0.5em;vertical-align:top}"
-    "img{max-width:100%;border:1px solid #ccc}"
+    "img,video{max-width:100%;border:1px solid #ccc}"
     "figcaption{font-size:0.9em;color:#555}table{border-collapse:collapse;margin:1em 0}"
     "th,td{border:1px solid #ccc;padding:0.3em 0.7em;text-align:right}"
     "th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}"

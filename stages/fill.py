@@ -183,5 +183,6 @@ def fill(ctx: Context[FillParams]) -> None:
         selection,
         texels.raster,
         np.random.default_rng(ctx.seed),
+        albedo=None if p.channel == "albedo" else albedo,
     )
     save_png(ctx.outputs["preview"], preview)

@@ -1,5 +1,6 @@
 """Preview sheets of a completion or a fill: textures before and after, where the texels came
-from, and renders of the mesh (pure: uint8 images for `stages.figures.save_png`)."""
+from, and lit renders of the mesh (pyrender, `stages.geometry.lit`; pure: uint8 images for
+`stages.figures.save_png`)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ import numpy as np
 from stages.apps.complete import DILATION, EMPTY, HOLE_FILL, KNOWN, MODEL
 from stages.figures import contact_sheet
 from stages.geometry.cameras import Camera
+from stages.geometry.lit import LitRenderer
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.sampling import sample_global_cameras
-from stages.geometry.texture import render_material
 from stages.geometry.uvraster import UVRaster
 
 # Display colours (sRGB uint8) of texel sources.
@@ -46,8 +47,7 @@ def completion_preview(
     """Sheet: partial texture, completed texture, texel sources; then `views` renders of the
     mesh with the partial texture (top) and the completed one (bottom)."""
     cameras = sample_global_cameras(views, rng, resolution=resolution)
-    before = [_render(mesh, caster, c, partial) for c in cameras]
-    after = [_render(mesh, caster, c, completed) for c in cameras]
+    before, after = _lit(mesh, cameras, partial), _lit(mesh, cameras, completed)
     images = [partial, completed, source_image(source), *before, *after]
     labels = ["partial", "completed", "sources", *(["before"] * views), *(["after"] * views)]
     return contact_sheet(images, labels, cols=max(3, views), tile=256)
@@ -62,10 +62,12 @@ def fill_preview(
     raster: UVRaster,
     rng: np.random.Generator,
     resolution: int = 256,
+    albedo: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sheet: texture before, after, the selection ((T, T) bool, `raster` its UV raster);
     renders before and after from the global camera (of eight) that sees the most selected
-    faces."""
+    faces. With `albedo`, before and after are packed (metallic, roughness, 0) material and the
+    renders show them lit on that base colour."""
     cameras = sample_global_cameras(8, rng, resolution=resolution)
     faces = np.zeros(len(mesh.faces), dtype=bool)
     faces[raster.face_id[selection & raster.mask]] = True
@@ -74,18 +76,18 @@ def fill_preview(
         g = render_gbuffer(mesh, camera, caster)
         return int(np.count_nonzero(faces[g.face_id[g.mask]]))
 
-    best = max(cameras, key=seen)
-    images = [
-        before,
-        after,
-        selection,
-        _render(mesh, caster, best, before),
-        _render(mesh, caster, best, after),
-    ]
+    best = [max(cameras, key=seen)]
+    if albedo is None:
+        renders = [*_lit(mesh, best, before), *_lit(mesh, best, after)]
+    else:
+        renders = [*_lit(mesh, best, albedo, before), *_lit(mesh, best, albedo, after)]
+    images = [before, after, selection, *renders]
     return contact_sheet(
         images, ["before", "after", "selection", "before", "after"], cols=3, tile=256
     )
 
 
-def _render(mesh: Mesh, caster: RayCaster, camera: Camera, texture: np.ndarray) -> np.ndarray:
-    return render_material(render_gbuffer(mesh, camera, caster), texture).albedo
+def _lit(mesh: Mesh, cameras: list[Camera], albedo: np.ndarray,
+         material: np.ndarray | None = None) -> list[np.ndarray]:
+    with LitRenderer(mesh, albedo, material) as renderer:
+        return [renderer.render(c)[0] for c in cameras]

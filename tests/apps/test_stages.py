@@ -63,7 +63,7 @@ def test_complete_writes_a_full_texture_and_a_preview(completed, upstream):
 
 def test_complete_passes_average_only_what_the_model_made(completed, upstream,
                                                           tiny_model_folder, tmp_path):
-    inputs, mesh = upstream
+    inputs, _ = upstream
     params = CompleteParams(brush_patches=16, passes=1, **FAST)
     one = read_texture_folder(_run(complete, params, {**inputs, "model": tiny_model_folder},
                                    tmp_path, "one")["texture"])

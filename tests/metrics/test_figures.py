@@ -127,3 +127,20 @@ def test_html_report_writes_a_folder_naming_every_image_and_table(tmp_path):
         report.image(tmp_path / "absent.png")
     with pytest.raises(ValueError, match=r"table row 0 has 2 cells, expected 3"):
         report.table([["a", 1]], columns=["x", "y", "z"])
+
+
+def test_save_mp4_writes_h264_with_every_frame_and_plays_in_the_report(tmp_path):
+    from stages.figures import save_mp4
+    from tests.media import mp4_stream
+
+    frames = [np.full((33, 47, 3), 20 * k, np.uint8) for k in range(7)]  # odd sides
+    path = save_mp4(tmp_path / "spin.mp4", frames)
+    assert mp4_stream(path) == ("h264", 7)
+    assert [p.name for p in tmp_path.iterdir()] == ["spin.mp4"]  # no temporary left
+    report = HtmlReport("r")
+    report.image(path, "spin")
+    page = report.write(tmp_path / "report").read_text()
+    assert '<video src="figure_001_spin.mp4"' in page and "<img" not in page
+    with pytest.raises(ValueError, match="one size"):
+        save_mp4(tmp_path / "bad.mp4", [frames[0], np.zeros((8, 8, 3), np.uint8)])
+    assert not (tmp_path / "bad.mp4").exists()

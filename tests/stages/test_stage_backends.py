@@ -14,6 +14,7 @@ from stages.export import ExportParams, export
 from stages.generate_views import GenerateViewsParams, generate_views
 from stages.io.artifacts import write_json
 from stages.io.images import read_image, write_png
+from tests.media import mp4_stream
 from tests.runstage import run_stage
 
 
@@ -67,3 +68,5 @@ def test_export_with_a_completed_texture_and_without_one(smoke_data, tmp_path):
     image = geometry.visual.material.baseColorTexture
     assert image.size == (256, 256)
     assert out["preview"].stat().st_size > 1000
+    assert mp4_stream(out["turntable"]) == ("h264", 48)
+

@@ -1,0 +1,175 @@
+"""Lit PBR renders with pyrender: the pictures a person looks at (previews, turntables).
+
+The Embree ray caster (`stages.geometry.raycast`) stays the G-buffer and back-projection engine;
+this module draws a textured mesh as a glTF viewer would: its metallic-roughness material (base
+colour, and metallic / roughness when given) under a fixed studio rig (a key light above the
+camera, a fill from the other side, a rim from behind, and six dim lights from the axes with an
+ambient term as an environment-like fill), offscreen and headless through EGL (Mesa's software
+rasteriser where there is no GPU, the GPU's EGL where there is one). Cameras are
+`stages.geometry.cameras.Camera` values, the convention the ray caster uses (OpenGL: looking
+down -Z, +Y up, vertical field of view), so a pyrender depth and an Embree depth of one camera
+agree (`tests/geometry/test_lit.py`).
+
+`start_pyrender` is the one place that knows what pyrender 0.1.45 needs on this stack: the EGL
+platform chosen before OpenGL loads, the `np.infty` name numpy 2 removed, and a clear error
+naming the Debian packages when no EGL context starts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+from stages.geometry.cameras import Camera
+from stages.geometry.mesh import Mesh
+
+# Debian packages that give pyrender a headless EGL context without a GPU.
+EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2"
+# The studio rig in the camera frame: (direction the light travels towards, intensity).
+_RIG = (((-0.45, -0.6, -1.0), 3.2),   # key, from above right of the camera
+        ((0.8, -0.15, -0.6), 1.1),    # fill, from the left
+        ((0.1, -0.35, 1.0), 1.6))     # rim, from behind
+_DOME = 0.35  # intensity of each of the six axis lights (fixed in the world frame)
+_AMBIENT = 0.12
+_BACKGROUND = 0.03
+
+
+class RenderError(RuntimeError):
+    """pyrender could not start (no EGL, or a missing system library)."""
+
+
+@cache
+def start_pyrender() -> Any:
+    """The pyrender module, ready for offscreen rendering, or RenderError naming the fix."""
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    if not hasattr(np, "infty"):  # pyrender 0.1.45 still uses the alias numpy 2 removed
+        np.infty = np.inf
+    try:
+        import pyrender
+
+        pyrender.OffscreenRenderer(8, 8).delete()
+    except Exception as exc:  # any failure to load OpenGL or start EGL means the same fix
+        raise RenderError(
+            f"pyrender cannot start an offscreen OpenGL context ({type(exc).__name__}: "
+            f"{str(exc).strip() or 'no detail'}; PYOPENGL_PLATFORM="
+            f"{os.environ.get('PYOPENGL_PLATFORM')}): install Mesa's EGL with "
+            f"`apt-get install {EGL_PACKAGES}` (or the GPU driver's EGL)"
+        ) from None
+    return pyrender
+
+
+def camera_pose(camera: Camera) -> np.ndarray:
+    """(4, 4) camera-to-world matrix of `camera` (pyrender's pose convention, OpenGL's)."""
+    return np.linalg.inv(camera.view_matrix())
+
+
+class LitRenderer:
+    """Offscreen lit renders of one textured mesh, reusing one GL context and scene.
+
+    mesh     : the mesh (its UVs carry the textures; its normal map is not drawn)
+    albedo   : (T, T, 3) float linear base colour in [0, 1]
+    material : optional (T, T, 3) float packed (metallic, roughness, 0), as `complete` writes it;
+               without it the surface is a dielectric of roughness `roughness`
+    """
+
+    def __init__(self, mesh: Mesh, albedo: np.ndarray, material: np.ndarray | None = None,
+                 roughness: float = 0.6):
+        from stages.figures import to_display
+
+        pyrender = start_pyrender()
+        import trimesh
+        from PIL import Image
+
+        albedo = np.asarray(albedo, dtype=np.float32)
+        if albedo.ndim != 3 or albedo.shape[2] != 3 or not np.isfinite(albedo).all():
+            raise ValueError(f"albedo must be a finite (T, T, 3) image, got {albedo.shape}")
+        base = Image.fromarray(to_display(np.clip(albedo, 0.0, 1.0), "color"))
+        maps: dict[str, Any] = {"baseColorTexture": base, "metallicFactor": 0.0,
+                                "roughnessFactor": roughness}
+        if material is not None:
+            m = np.clip(np.asarray(material, dtype=np.float32), 0.0, 1.0)
+            gltf = np.stack([np.zeros_like(m[..., 0]), m[..., 1], m[..., 0]], axis=-1)
+            maps.update(metallicRoughnessTexture=Image.fromarray(
+                np.round(gltf * 255).astype(np.uint8)), metallicFactor=1.0, roughnessFactor=1.0)
+        visual = trimesh.visual.TextureVisuals(
+            uv=mesh.uv, material=trimesh.visual.material.PBRMaterial(**maps))
+        tri = trimesh.Trimesh(mesh.vertices, mesh.faces, visual=visual, process=False)
+        self._pyrender = pyrender
+        self._scene = pyrender.Scene(ambient_light=np.full(3, _AMBIENT),
+                                     bg_color=np.array([*(3 * [_BACKGROUND]), 0.0]))
+        self._scene.add(pyrender.Mesh.from_trimesh(tri, smooth=True))
+        for axis in np.vstack([np.eye(3), -np.eye(3)]):
+            self._scene.add(pyrender.DirectionalLight(intensity=_DOME), pose=_towards(axis))
+        self._rig = [self._scene.add(pyrender.DirectionalLight(intensity=i)) for _, i in _RIG]
+        self._camera = None
+        self._renderers: dict[tuple[int, int], Any] = {}
+
+    def render(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W, 3) uint8 display colour (over a dark background) and (H, W) float32 depth
+        along -Z (inf off the mesh) seen by `camera`; the rig follows the camera."""
+        pose = camera_pose(camera)
+        if self._camera is not None:
+            self._scene.remove_node(self._camera)
+        near = 0.01
+        self._camera = self._scene.add(self._pyrender.PerspectiveCamera(
+            yfov=camera.fov_y, aspectRatio=camera.width / camera.height, znear=near,
+            zfar=100.0), pose=pose)
+        for node, (direction, _) in zip(self._rig, _RIG, strict=True):
+            self._scene.set_pose(node, pose @ _towards(np.array(direction, float)))
+        size = (camera.width, camera.height)
+        if size not in self._renderers:
+            self._renderers[size] = self._pyrender.OffscreenRenderer(*size)
+        colour, depth = self._renderers[size].render(self._scene)
+        depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
+        return np.ascontiguousarray(colour[..., :3]), depth
+
+    def close(self) -> None:
+        """Free the GL contexts (also done when the renderer is garbage-collected)."""
+        for renderer in self._renderers.values():
+            renderer.delete()
+        self._renderers.clear()
+
+    def __enter__(self) -> LitRenderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def orbit_cameras(frames: int, size: int = 256, elevation_deg: float = 20.0,
+                  fov_deg: float = 40.0) -> list[Camera]:
+    """`frames` cameras around +Y at one elevation, each framing the unit cube."""
+    distance = 0.8660254 / math.sin(math.radians(fov_deg / 2))
+    e = math.radians(elevation_deg)
+    cams = []
+    for k in range(frames):
+        a = 2 * math.pi * k / frames
+        d = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+        cams.append(Camera(tuple(distance * d), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                           math.radians(fov_deg), size, size))
+    return cams
+
+
+def turntable(mesh: Mesh, albedo: np.ndarray, material: np.ndarray | None = None,
+              frames: int = 24, size: int = 256) -> list[np.ndarray]:
+    """Lit renders from `frames` azimuths around +Y, as (size, size, 3) uint8 frames."""
+    with LitRenderer(mesh, albedo, material) as renderer:
+        return [renderer.render(c)[0] for c in orbit_cameras(frames, size)]
+
+
+def _towards(direction: np.ndarray) -> np.ndarray:
+    """(4, 4) pose of a directional light shining along `direction` (pyrender lights shine
+    down their local -Z)."""
+    z = -np.asarray(direction, dtype=np.float64)
+    z /= np.linalg.norm(z)
+    helper = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pose

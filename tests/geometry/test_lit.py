@@ -1,0 +1,85 @@
+"""pyrender's lit renders: one camera convention with the Embree G-buffer, PBR highlights, and a
+clear error when EGL cannot start."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from stages.geometry.lit import LitRenderer, orbit_cameras, turntable
+from stages.geometry.raycast import RayCaster, render_gbuffer
+from tests.geometry.render_meshes import load_shared, uv_sphere
+
+
+def test_pyrender_and_embree_agree_on_coverage_and_depth(shared_meshes):
+    mesh, texture = load_shared(shared_meshes, "fish")
+    caster = RayCaster(mesh)
+    with LitRenderer(mesh, texture) as renderer:
+        for camera in orbit_cameras(3, size=256, elevation_deg=25.0):
+            g = render_gbuffer(mesh, camera, caster)
+            colour, depth = renderer.render(camera)
+            hit = np.isfinite(depth)
+            assert colour.shape == (256, 256, 3) and colour.dtype == np.uint8
+            assert 0.02 < g.mask.mean() < 0.9
+            assert (hit == g.mask).mean() >= 0.99
+            # Depths within 1e-3 of the unit cube where both hit. pyrender reads depth from
+            # one sample of its 4x multisampled buffer, up to 0.4 px from the pixel centre
+            # the ray caster uses, so on a slope the tolerance adds half a pixel of the
+            # depth's slope; where the surface faces the camera 1e-3 holds alone.
+            gy, gx = np.gradient(np.where(g.mask, g.depth, np.nan))
+            slope = np.abs(gx) + np.abs(gy)
+            both = hit & g.mask & np.isfinite(slope)
+            error = np.zeros_like(depth)
+            error[both] = np.abs(depth[both] - g.depth[both])
+            assert (error[both] <= 1e-3 + 0.5 * slope[both]).mean() >= 0.99
+            flat = both & (slope < 2e-3)
+            assert flat.sum() > 100 and error[flat].max() <= 1e-3
+
+
+def test_metallic_surfaces_show_highlights_a_dielectric_lacks():
+    sphere = uv_sphere()
+    albedo = np.full((64, 64, 3), 0.5, np.float32)
+    camera = orbit_cameras(1, size=128)[0]
+    shiny = np.zeros((64, 64, 3), np.float32)
+    shiny[..., 0], shiny[..., 1] = 1.0, 0.15  # metallic 1, roughness 0.15
+    matte = np.zeros((64, 64, 3), np.float32)
+    matte[..., 1] = 1.0  # metallic 0, roughness 1
+    with LitRenderer(sphere, albedo, shiny) as r:
+        metal, depth = r.render(camera)
+    with LitRenderer(sphere, albedo, matte) as r:
+        rough, _ = r.render(camera)
+    on = np.isfinite(depth)
+    # a polished metal concentrates light: brighter peaks and more contrast over the sphere
+    assert np.percentile(metal[on].max(axis=1), 99.5) > np.percentile(rough[on].max(axis=1), 99.5)
+    assert metal[on].astype(float).std() > 1.5 * rough[on].astype(float).std()
+
+
+def test_turntable_frames_differ_and_frame_the_mesh():
+    sphere = uv_sphere()
+    albedo = np.zeros((64, 64, 3), np.float32)
+    albedo[:, :32] = (0.8, 0.1, 0.1)
+    albedo[:, 32:] = (0.1, 0.1, 0.8)
+    frames = turntable(sphere, albedo, frames=4, size=64)
+    assert len(frames) == 4 and all(f.shape == (64, 64, 3) for f in frames)
+    assert np.abs(frames[0].astype(int) - frames[2].astype(int)).mean() > 5
+    edge = np.concatenate([frames[0][0], frames[0][-1], frames[0][:, 0], frames[0][:, -1]])
+    assert edge.max() < 20  # the unit cube fits: only background on the border
+
+
+def test_a_failing_egl_start_is_one_clear_line():
+    env = {**os.environ, "PYOPENGL_PLATFORM": "egl", "__EGL_VENDOR_LIBRARY_DIRS": "/nonexistent",
+           "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/none.json"}
+    code = ("from stages.geometry.lit import RenderError, start_pyrender\n"
+            "try:\n    start_pyrender()\nexcept RenderError as e:\n    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    if not out.stdout.strip():
+        pytest.skip(f"EGL started without a vendor library here: {out.stderr[-200:]}")
+    line = out.stdout.strip()
+    assert "\n" not in line and line.startswith("pyrender cannot start an offscreen OpenGL")
+    assert line.endswith("install Mesa's EGL with `apt-get install libegl1 libegl-mesa0 "
+                         "libgl1 libgl1-mesa-dri libgles2` (or the GPU driver's EGL)")

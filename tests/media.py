@@ -1,0 +1,17 @@
+"""Reading back the videos the product writes."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+
+import imageio_ffmpeg
+
+
+def mp4_stream(path) -> tuple[str, int]:
+    """(codec, frame count) of an MP4's video stream, read by the ffmpeg imageio-ffmpeg ships
+    (it has no ffprobe: `ffmpeg -i` prints the stream line, `count_frames_and_secs` decodes)."""
+    info = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
+                          capture_output=True, text=True).stderr
+    codec = re.search(r"Video: (\w+)", info)
+    return (codec.group(1) if codec else info), imageio_ffmpeg.count_frames_and_secs(path)[0]
