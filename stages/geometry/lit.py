@@ -30,11 +30,11 @@ from stages.geometry.mesh import Mesh
 # Debian packages that give pyrender a headless EGL context without a GPU.
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2"
 # The studio rig in the camera frame: (direction the light travels towards, intensity).
-_RIG = (((-0.45, -0.6, -1.0), 3.2),   # key, from above right of the camera
-        ((0.8, -0.15, -0.6), 1.1),    # fill, from the left
+_RIG = (((-0.45, -0.6, -1.0), 4.5),   # key, from above right of the camera
+        ((0.8, -0.15, -0.6), 1.6),    # fill, from the left
         ((0.1, -0.35, 1.0), 1.6))     # rim, from behind
-_DOME = 0.35  # intensity of each of the six axis lights (fixed in the world frame)
-_AMBIENT = 0.12
+_DOME = 0.5  # intensity of each of the six axis lights (fixed in the world frame)
+_AMBIENT = 0.25
 _BACKGROUND = 0.03
 
 
@@ -69,7 +69,8 @@ def camera_pose(camera: Camera) -> np.ndarray:
 
 
 class LitRenderer:
-    """Offscreen lit renders of one textured mesh, reusing one GL context and scene.
+    """Offscreen lit renders of one textured mesh, reusing one GL context and scene (cameras
+    may differ in image size).
 
     mesh     : the mesh (its UVs carry the textures; its normal map is not drawn)
     albedo   : (T, T, 3) float linear base colour in [0, 1]
@@ -107,7 +108,7 @@ class LitRenderer:
             self._scene.add(pyrender.DirectionalLight(intensity=_DOME), pose=_towards(axis))
         self._rig = [self._scene.add(pyrender.DirectionalLight(intensity=i)) for _, i in _RIG]
         self._camera = None
-        self._renderers: dict[tuple[int, int], Any] = {}
+        self._renderer = None  # one GL context per scene (pyrender binds meshes to it)
 
     def render(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 3) uint8 display colour (over a dark background) and (H, W) float32 depth
@@ -121,18 +122,18 @@ class LitRenderer:
             zfar=100.0), pose=pose)
         for node, (direction, _) in zip(self._rig, _RIG, strict=True):
             self._scene.set_pose(node, pose @ _towards(np.array(direction, float)))
-        size = (camera.width, camera.height)
-        if size not in self._renderers:
-            self._renderers[size] = self._pyrender.OffscreenRenderer(*size)
-        colour, depth = self._renderers[size].render(self._scene)
+        if self._renderer is None:
+            self._renderer = self._pyrender.OffscreenRenderer(camera.width, camera.height)
+        self._renderer.viewport_width, self._renderer.viewport_height = camera.width, camera.height
+        colour, depth = self._renderer.render(self._scene)
         depth = np.where(depth > 0, depth, np.inf).astype(np.float32)
         return np.ascontiguousarray(colour[..., :3]), depth
 
     def close(self) -> None:
-        """Free the GL contexts (also done when the renderer is garbage-collected)."""
-        for renderer in self._renderers.values():
-            renderer.delete()
-        self._renderers.clear()
+        """Free the GL context (also done when the renderer is garbage-collected)."""
+        if self._renderer is not None:
+            self._renderer.delete()
+            self._renderer = None
 
     def __enter__(self) -> LitRenderer:
         return self

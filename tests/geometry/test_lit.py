@@ -63,6 +63,9 @@ def test_turntable_frames_differ_and_frame_the_mesh():
     albedo = np.zeros((64, 64, 3), np.float32)
     albedo[:, :32] = (0.8, 0.1, 0.1)
     albedo[:, 32:] = (0.1, 0.1, 0.8)
+    with LitRenderer(sphere, albedo) as r:  # one renderer, cameras of two sizes
+        small, big = (r.render(orbit_cameras(1, size=n)[0])[0] for n in (32, 96))
+    assert small.shape == (32, 32, 3) and big.shape == (96, 96, 3)
     frames = turntable(sphere, albedo, frames=4, size=64)
     assert len(frames) == 4 and all(f.shape == (64, 64, 3) for f in frames)
     assert np.abs(frames[0].astype(int) - frames[2].astype(int)).mean() > 5
