@@ -6,7 +6,7 @@ cameras over the whole surface chosen greedily (each overlapping completed textu
 targets and references through the trained model with synchronised diffusion, predictions
 back-projected into still-empty texels, seams dilated and holes filled. `passes` such
 completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
-posterior mean (on the benchmark 4 passes gave +0.2-0.4 dB and +0.01-0.04 SSIM over one, for
+posterior mean (on the benchmark 4 passes gave +0.0-0.5 dB and +0.01-0.04 SSIM over one, for
 less detail). The model may come from another mesh (transfer: wire `model` to
 `{from: train.model, mesh: other}`).
 

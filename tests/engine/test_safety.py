@@ -257,7 +257,8 @@ def test_secret_value_never_stored_or_logged(env, monkeypatch):
 
 
 def test_an_interrupted_run_records_what_finished(env):
-    env.write(STEPS)
+    # 40 steps of 0.5 s: the Ctrl-C lands mid-stage even when the machine is busy
+    env.write(STEPS.replace("steps: 10", "steps: 40"))
     argv, full_env = env.command("run", "dag.yaml", "--executor", "inline")
     proc = subprocess.Popen(argv, env={**full_env, "GLOSS_TEST_SLEEP": "0.5"}, cwd=env.root,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -265,6 +266,7 @@ def test_an_interrupted_run_records_what_finished(env):
     while not (_manifests(env.store, "source") and list(env.store.root.glob("tmp/*.progress.*"))):
         assert time.monotonic() < deadline, "the run never reached the steps stage"
         time.sleep(0.1)
+    assert _manifests(env.store, "steps") == []
     proc.send_signal(signal.SIGINT)  # Ctrl-C while `steps` runs
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "gloss: error: interrupted" in err
