@@ -8,6 +8,9 @@ over `blend_margin` texels. Every texel outside the selection and its margin sta
 With `channel: material` the packed (metallic, roughness, 0) texture is filled from a material
 brush instead of the albedo. The model may come from another mesh (transfer).
 
+Outputs: `texture`, `preview.png` (maps and lit renders before and after) and
+`before_after.mp4` (the mesh before and after, lit and turning side by side).
+
 Each fill is an artifact: wire `texture` to the previous fill (or completion) to chain fills;
 history and undo are the store's runs (`gloss lineage`, `gloss fill` pins its runs).
 """
@@ -35,6 +38,8 @@ class FillParams(Params):
         None, ge=16, description="texture side without a current texture (default: the mesh's)"
     )
     blend_margin: int = Field(4, ge=0, description="texels around the selection blended")
+    turntable_frames: int = Field(24, ge=1, le=240, description="frames of before_after.mp4 "
+                                  "(the texture before and after, lit, turning side by side)")
     batch_targets: int = Field(8, ge=1, description="target patches per batch")
     batch_references: int = Field(8, ge=1, description="reference patches per batch")
     steps: int | None = Field(None, ge=1, description="sampler steps (default: the model's "
@@ -72,7 +77,7 @@ class FillParams(Params):
         "brush": "make_brush.brush",
         "texture": Input("complete.texture", optional=True),
     },
-    outputs={"texture": "texture/", "preview": "preview.png"},
+    outputs={"texture": "texture/", "preview": "preview.png", "before_after": "before_after.mp4"},
     params=FillParams,
     resources=Resources(cpus=2),
     warm=True,
@@ -102,7 +107,8 @@ def fill(ctx: Context[FillParams]) -> None:
     from stages.apps.previews import fill_preview
     from stages.apps.references import make_descriptor
     from stages.apps.sync import sampling_settings
-    from stages.figures import save_png
+    from stages.figures import save_mp4, save_png
+    from stages.geometry.lit import turntable_pair
     from stages.geometry.raycast import RayCaster
     from stages.io.images import read_image
     from stages.io.mesh_artifact import load_prepared
@@ -186,3 +192,5 @@ def fill(ctx: Context[FillParams]) -> None:
         albedo=None if p.channel == "albedo" else albedo,
     )
     save_png(ctx.outputs["preview"], preview)
+    save_mp4(ctx.outputs["before_after"], turntable_pair(
+        mesh, (albedo, material), (out.albedo, out.material), frames=p.turntable_frames))

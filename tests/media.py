@@ -8,10 +8,14 @@ import subprocess
 import imageio_ffmpeg
 
 
-def mp4_stream(path) -> tuple[str, int]:
-    """(codec, frame count) of an MP4's video stream, read by the ffmpeg imageio-ffmpeg ships
-    (it has no ffprobe: `ffmpeg -i` prints the stream line, `count_frames_and_secs` decodes)."""
+def mp4_stream(path) -> tuple[str, int, tuple[int, int]]:
+    """(codec, frame count, (width, height)) of an MP4's video stream, read by the ffmpeg
+    imageio-ffmpeg ships (it has no ffprobe: `ffmpeg -i` prints the stream line,
+    `count_frames_and_secs` decodes)."""
     info = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
                           capture_output=True, text=True).stderr
-    codec = re.search(r"Video: (\w+)", info)
-    return (codec.group(1) if codec else info), imageio_ffmpeg.count_frames_and_secs(path)[0]
+    stream = re.search(r"Video: (\w+).*?, (\d+)x(\d+)", info)
+    if stream is None:
+        return info, 0, (0, 0)
+    frames = imageio_ffmpeg.count_frames_and_secs(path)[0]
+    return stream.group(1), frames, (int(stream.group(2)), int(stream.group(3)))

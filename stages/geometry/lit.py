@@ -163,6 +163,16 @@ def turntable(mesh: Mesh, albedo: np.ndarray, material: np.ndarray | None = None
         return [renderer.render(c)[0] for c in orbit_cameras(frames, size)]
 
 
+def turntable_pair(mesh: Mesh, before: tuple[np.ndarray, np.ndarray | None],
+                   after: tuple[np.ndarray, np.ndarray | None], frames: int = 24,
+                   size: int = 256) -> list[np.ndarray]:
+    """`turntable` of two (albedo, material) textures side by side, turning together:
+    (size, 2 size, 3) uint8 frames, before on the left."""
+    left = turntable(mesh, *before, frames=frames, size=size)
+    right = turntable(mesh, *after, frames=frames, size=size)
+    return [np.concatenate([a, b], axis=1) for a, b in zip(left, right, strict=True)]
+
+
 def _towards(direction: np.ndarray) -> np.ndarray:
     """(4, 4) pose of a directional light shining along `direction` (pyrender lights shine
     down their local -Z)."""

@@ -18,6 +18,7 @@ from stages.io.mesh_files import load_mesh_file
 from stages.make_brush import MakeBrushParams, make_brush
 from tests.apps.scenes import bumpy_ball, true_texture
 from tests.apps.upstream import write_prepared, write_view_artifacts
+from tests.media import mp4_stream
 from tests.runstage import run_stage
 
 SIZE = 64  # texture side
@@ -189,6 +190,7 @@ def test_fill_on_a_completed_texture_changes_only_the_selection(
         completed["texture"] / "alpha.png"
     ).read_bytes()
     assert read_image(out["preview"]).shape[1] == 3 * 256
+    assert mp4_stream(out["before_after"]) == ("h264", 24, (512, 256))
 
 
 def test_fill_from_a_uv_mask_and_of_the_material_channel(upstream, tiny_model_folder, tmp_path):
@@ -220,6 +222,7 @@ def test_fill_from_a_uv_mask_and_of_the_material_channel(upstream, tiny_model_fo
     assert texture.material[SIZE // 2 + 8 :, : SIZE // 4].max() > 0.0
     assert texture.material[: SIZE // 2 - 4].max() == 0.0  # nothing outside the mask's margin
     assert texture.coverage["channel"] == "material"
+    assert mp4_stream(out["before_after"])[:2] == ("h264", 24)
 
 
 def test_fill_transfers_a_model_trained_on_another_mesh(

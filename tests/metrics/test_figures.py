@@ -135,7 +135,7 @@ def test_save_mp4_writes_h264_with_every_frame_and_plays_in_the_report(tmp_path)
 
     frames = [np.full((33, 47, 3), 20 * k, np.uint8) for k in range(7)]  # odd sides
     path = save_mp4(tmp_path / "spin.mp4", frames)
-    assert mp4_stream(path) == ("h264", 7)
+    assert mp4_stream(path) == ("h264", 7, (48, 34))
     assert [p.name for p in tmp_path.iterdir()] == ["spin.mp4"]  # no temporary left
     report = HtmlReport("r")
     report.image(path, "spin")

@@ -68,5 +68,5 @@ def test_export_with_a_completed_texture_and_without_one(smoke_data, tmp_path):
     image = geometry.visual.material.baseColorTexture
     assert image.size == (256, 256)
     assert out["preview"].stat().st_size > 1000
-    assert mp4_stream(out["turntable"]) == ("h264", 48)
+    assert mp4_stream(out["turntable"]) == ("h264", 48, (256, 256))
 
