@@ -116,7 +116,7 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     write_json(ctx.outputs["metrics"], _finite(result))
     # 4. The report.
     _report(ctx.outputs["report"], result, textures, renders, ref, mesh, ctx.inputs["views"],
-            view, texture, alpha, truth, p.turntable_frames)
+            view, texture, alpha, truth, p.turntable_frames, cams.opposite)
 
 
 def _ground_truth(choice, view_folder, prepared, size):
@@ -165,11 +165,11 @@ def _finite(value):
 
 
 def _report(folder, result, textures, renders, ref, mesh, views, view, partial, alpha, truth,
-            frames):
+            frames, opposite):
     import numpy as np
 
     from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif, save_mp4
-    from stages.geometry.lit import turntable
+    from stages.geometry.lit import LitRenderer, turntable
     from stages.io.images import read_image
     from stages.metrics.ranking import BETTER, best_methods, verdict
 
@@ -203,7 +203,13 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     if ref.opposite_truth is not None:
         tiles.append(ref.opposite_truth)
         labels.append("ground truth")
-    r.image(contact_sheet(tiles, labels, tile=256), "opposite-side renders")
+    r.image(contact_sheet(tiles, labels, tile=256), "opposite-side renders of the albedo (what "
+            "ssim_opposite and psnr_opposite compare; ray cast, unlit)")
+    lit, lit_labels = [], [*textures] + (["ground truth"] if truth is not None else [])
+    for tex in [*textures.values(), *([truth] if truth is not None else [])]:
+        with LitRenderer(mesh, tex) as renderer:
+            lit.append(renderer.render(opposite)[0])
+    r.image(contact_sheet(lit, lit_labels, tile=256), "the same side lit (pyrender)")
     r.heading("Texture maps")
     tiles = [partial, *textures.values()] + ([truth] if truth is not None else [])
     labels = ["partial", *textures] + (["ground truth"] if truth is not None else [])

@@ -256,20 +256,29 @@ def test_secret_value_never_stored_or_logged(env, monkeypatch):
     assert "GLOSS_TEST_KEY" in node.error and "not set" in node.error
 
 
+def _as_from_a_shell() -> None:
+    """In the child before exec: Ctrl-C handled by default and not blocked, as a shell starts a
+    command (a library in the test process may have left SIGINT ignored at the C level, which a
+    child would inherit, and Python then never raises KeyboardInterrupt)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+
+
 def test_an_interrupted_run_records_what_finished(env):
     # 40 steps of 0.5 s: the Ctrl-C lands mid-stage even when the machine is busy
     env.write(STEPS.replace("steps: 10", "steps: 40"))
     argv, full_env = env.command("run", "dag.yaml", "--executor", "inline")
     proc = subprocess.Popen(argv, env={**full_env, "GLOSS_TEST_SLEEP": "0.5"}, cwd=env.root,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_from_a_shell)
     deadline = time.monotonic() + 60
     while not (_manifests(env.store, "source") and list(env.store.root.glob("tmp/*.progress.*"))):
         assert time.monotonic() < deadline, "the run never reached the steps stage"
         time.sleep(0.1)
     assert _manifests(env.store, "steps") == []
     proc.send_signal(signal.SIGINT)  # Ctrl-C while `steps` runs
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "gloss: error: interrupted" in err
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "gloss: error: interrupted" in err, (out, err)
     nodes = env.store.read_dag_state("s")["nodes"]
     assert set(nodes) == {"source@a"}  # the finished run is recorded, the interrupted one not
     assert (env.store.root / "views/s/a/source").exists()
