@@ -13,6 +13,8 @@ the page faults that dominated whole-image passes.
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import cv2
@@ -80,13 +82,20 @@ class GBuffer(NamedTuple):
 class RayCaster:
     """Embree scene and interpolation table of one mesh; build once, render many views.
 
-    mesh : the `Mesh` to cast against; `render_gbuffer` must get this same object
+    mesh    : the `Mesh` to cast against; `render_gbuffer` must get this same object
+    threads : threads for ray queries (Embree runs them without the GIL); default
+              OMP_NUM_THREADS, which gloss sets to a run's CPU slots, else every CPU. Results
+              do not depend on it.
     """
 
-    def __init__(self, mesh: Mesh) -> None:
+    def __init__(self, mesh: Mesh, threads: int | None = None) -> None:
         if len(mesh.faces) == 0:
             raise ValueError("mesh has no faces: nothing to ray cast; check prepare_mesh's report")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1, got {threads}")
         self.mesh = mesh
+        self.threads = threads or int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+        self._pool: ThreadPoolExecutor | None = None
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(
             self._scene,
@@ -114,7 +123,17 @@ class RayCaster:
         returns Embree's arrays: primID (n,) int32 face (-1: miss), u, v (n,) float32 (the hit
         is (1 - u - v) p0 + u p1 + v p2), tfar (n,) float32 ray parameter of the hit
         """
-        return self._scene.run(origins, directions, output=1)
+        n = len(directions)
+        parts = min(self.threads, n // _MIN_THREAD_RAYS)
+        if parts < 2:
+            return self._scene.run(origins, directions, output=1)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="embree")
+        cuts = np.linspace(0, n, parts + 1).astype(int)
+        chunks = list(self._pool.map(
+            lambda a, b: self._scene.run(origins[a:b], directions[a:b], output=1),
+            cuts[:-1], cuts[1:]))
+        return {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
 
     def interpolate(self, face_id: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(K, n) float32 channel-major attributes at hits (zero where face_id is -1): rows
@@ -198,6 +217,8 @@ def render_gbuffer(mesh: Mesh, camera: Camera, caster: RayCaster, supersample: i
 
 # Rays per band of `render_gbuffer` (~16 floats of temporaries each).
 _BAND_RAYS = 1 << 14
+# Fewest rays per thread of `RayCaster.intersect` (below, one call costs less than a hand-off).
+_MIN_THREAD_RAYS = 1 << 12
 
 
 class _Samples(NamedTuple):

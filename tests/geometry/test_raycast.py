@@ -137,6 +137,20 @@ def test_caster_must_match_the_mesh(plane):
         render_gbuffer(plane, cam, RayCaster(other))
 
 
+def test_threaded_ray_queries_equal_one_thread(fine_sphere):
+    cam = Camera((0.3, 0.4, 1.6), (0, 0, 0), (0, 1, 0), 0.9, 200, 180)  # 36k rays: 4 parts
+    one, four = RayCaster(fine_sphere, threads=1), RayCaster(fine_sphere, threads=4)
+    rays = cam.rays()
+    o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    a, b = one.intersect(o, d), four.intersect(o, d)
+    assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
+    assert (a["primID"] >= 0).mean() > 0.2
+    ga, gb = render_gbuffer(fine_sphere, cam, one, 3), render_gbuffer(fine_sphere, cam, four, 3)
+    assert all(np.array_equal(x, y) for x, y in zip(ga, gb, strict=True))
+    with pytest.raises(ValueError, match="threads must be at least 1"):
+        RayCaster(fine_sphere, threads=0)
+
+
 def _check_local_cameras(mesh: Mesh, rng: np.random.Generator, n: int) -> float:
     """Render each local camera; return the fraction whose centre pixel hits the sampled point
     (asserting position and depth there)."""
