@@ -12,7 +12,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml Makefile
 	@# pyrender draws offscreen through EGL: Mesa's software EGL where there is no GPU.
-	if ! ldconfig -p | grep -q 'libEGL_mesa.so.0'; then \
+	if ! PATH="$$PATH:/sbin:/usr/sbin" ldconfig -p | grep -q 'libEGL_mesa.so.0'; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; \
 	  else sudo apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; fi; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

@@ -169,7 +169,7 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     import numpy as np
 
     from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif, save_mp4
-    from stages.geometry.lit import LitRenderer, turntable
+    from stages.geometry.lit import lit_renders, turntable
     from stages.io.images import read_image
     from stages.metrics.ranking import BETTER, best_methods, verdict
 
@@ -205,11 +205,9 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
         labels.append("ground truth")
     r.image(contact_sheet(tiles, labels, tile=256), "opposite-side renders of the albedo (what "
             "ssim_opposite and psnr_opposite compare; ray cast, unlit)")
-    lit, lit_labels = [], [*textures] + (["ground truth"] if truth is not None else [])
-    for tex in [*textures.values(), *([truth] if truth is not None else [])]:
-        with LitRenderer(mesh, tex) as renderer:
-            lit.append(renderer.render(opposite)[0])
-    r.image(contact_sheet(lit, lit_labels, tile=256), "the same side lit (pyrender)")
+    shown = {**textures, **({"ground truth": truth} if truth is not None else {})}
+    lit = [lit_renders(mesh, [opposite], tex)[0] for tex in shown.values()]
+    r.image(contact_sheet(lit, list(shown), tile=256), "the same side lit (pyrender)")
     r.heading("Texture maps")
     tiles = [partial, *textures.values()] + ([truth] if truth is not None else [])
     labels = ["partial", *textures] + (["ground truth"] if truth is not None else [])

@@ -37,7 +37,7 @@ def export(ctx: Context[ExportParams]) -> None:
     import numpy as np
 
     from stages.figures import save_mp4, save_png
-    from stages.geometry.lit import turntable
+    from stages.geometry.lit import gltf_metallic_roughness, turntable
     from stages.geometry.preview import mesh_preview
     from stages.io.artifacts import write_json
     from stages.io.export import export_mesh
@@ -59,10 +59,8 @@ def export(ctx: Context[ExportParams]) -> None:
         size = prepared.texture_size
         albedo, source = np.full((size, size, 3), 0.5, np.float32), "none (plain grey)"
         ctx.log.warning("no texture to export: add a complete stage to the DAG")
-    # 2. The files (glTF packs metallic-roughness as (_, roughness, metallic)), and lit
-    #    renders of what was exported.
-    gltf = None if packed is None else np.stack(
-        [np.zeros_like(packed[..., 0]), packed[..., 1], packed[..., 0]], axis=-1)
+    # 2. The files, and lit renders of what was exported.
+    gltf = None if packed is None else gltf_metallic_roughness(packed)
     files = export_mesh(prepared, albedo, ctx.outputs["asset"], name,
                         formats=ctx.params.formats, texture_format=ctx.params.texture_format,
                         metallic_roughness=gltf, tx=ctx.params.tx)

@@ -9,7 +9,7 @@ import numpy as np
 from stages.apps.complete import DILATION, EMPTY, HOLE_FILL, KNOWN, MODEL
 from stages.figures import contact_sheet
 from stages.geometry.cameras import Camera
-from stages.geometry.lit import LitRenderer
+from stages.geometry.lit import lit_renders
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.sampling import sample_global_cameras
@@ -47,7 +47,7 @@ def completion_preview(
     """Sheet: partial texture, completed texture, texel sources; then `views` renders of the
     mesh with the partial texture (top) and the completed one (bottom)."""
     cameras = sample_global_cameras(views, rng, resolution=resolution)
-    before, after = _lit(mesh, cameras, partial), _lit(mesh, cameras, completed)
+    before, after = lit_renders(mesh, cameras, partial), lit_renders(mesh, cameras, completed)
     images = [partial, completed, source_image(source), *before, *after]
     labels = ["partial", "completed", "sources", *(["before"] * views), *(["after"] * views)]
     return contact_sheet(images, labels, cols=max(3, views), tile=256)
@@ -77,17 +77,9 @@ def fill_preview(
         return int(np.count_nonzero(faces[g.face_id[g.mask]]))
 
     best = [max(cameras, key=seen)]
-    if albedo is None:
-        renders = [*_lit(mesh, best, before), *_lit(mesh, best, after)]
-    else:
-        renders = [*_lit(mesh, best, albedo, before), *_lit(mesh, best, albedo, after)]
-    images = [before, after, selection, *renders]
+    shown = [(before, None), (after, None)] if albedo is None else [(albedo, before),
+                                                                    (albedo, after)]
+    images = [before, after, selection, *(lit_renders(mesh, best, *t)[0] for t in shown)]
     return contact_sheet(
         images, ["before", "after", "selection", "before", "after"], cols=3, tile=256
     )
-
-
-def _lit(mesh: Mesh, cameras: list[Camera], albedo: np.ndarray,
-         material: np.ndarray | None = None) -> list[np.ndarray]:
-    with LitRenderer(mesh, albedo, material) as renderer:
-        return [renderer.render(c)[0] for c in cameras]

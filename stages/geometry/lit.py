@@ -93,8 +93,7 @@ class LitRenderer:
         maps: dict[str, Any] = {"baseColorTexture": base, "metallicFactor": 0.0,
                                 "roughnessFactor": roughness}
         if material is not None:
-            m = np.clip(np.asarray(material, dtype=np.float32), 0.0, 1.0)
-            gltf = np.stack([np.zeros_like(m[..., 0]), m[..., 1], m[..., 0]], axis=-1)
+            gltf = gltf_metallic_roughness(np.clip(np.asarray(material, np.float32), 0.0, 1.0))
             maps.update(metallicRoughnessTexture=Image.fromarray(
                 np.round(gltf * 255).astype(np.uint8)), metallicFactor=1.0, roughnessFactor=1.0)
         visual = trimesh.visual.TextureVisuals(
@@ -156,11 +155,23 @@ def orbit_cameras(frames: int, size: int = 256, elevation_deg: float = 20.0,
     return cams
 
 
+def lit_renders(mesh: Mesh, cameras: list[Camera], albedo: np.ndarray,
+                material: np.ndarray | None = None) -> list[np.ndarray]:
+    """(H, W, 3) uint8 lit renders of the textured mesh, one per camera, in one GL context."""
+    with LitRenderer(mesh, albedo, material) as renderer:
+        return [renderer.render(c)[0] for c in cameras]
+
+
 def turntable(mesh: Mesh, albedo: np.ndarray, material: np.ndarray | None = None,
               frames: int = 24, size: int = 256) -> list[np.ndarray]:
     """Lit renders from `frames` azimuths around +Y, as (size, size, 3) uint8 frames."""
-    with LitRenderer(mesh, albedo, material) as renderer:
-        return [renderer.render(c)[0] for c in orbit_cameras(frames, size)]
+    return lit_renders(mesh, orbit_cameras(frames, size), albedo, material)
+
+
+def gltf_metallic_roughness(packed: np.ndarray) -> np.ndarray:
+    """(T, T, 3) packed (metallic, roughness, 0), as `complete` and `fill` write it, in glTF's
+    metallicRoughnessTexture layout (0, roughness, metallic)."""
+    return np.stack([np.zeros_like(packed[..., 0]), packed[..., 1], packed[..., 0]], axis=-1)
 
 
 def turntable_pair(mesh: Mesh, before: tuple[np.ndarray, np.ndarray | None],

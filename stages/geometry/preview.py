@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from stages.figures import contact_sheet
-from stages.geometry.lit import LitRenderer
+from stages.geometry.lit import lit_renders
 from stages.geometry.prepare import PreparedMesh
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.sampling import sample_global_cameras
@@ -25,8 +25,7 @@ def mesh_preview(prepared: PreparedMesh, size: int = 256, texture: np.ndarray | 
     cams = sample_global_cameras(4, np.random.default_rng(0), (math.radians(15),) * 2,
                                  resolution=size)
     if texture is not None:
-        with LitRenderer(mesh, texture, material) as renderer:
-            tiles = [renderer.render(cam)[0] for cam in cams]
+        tiles = lit_renders(mesh, cams, texture, material)
     else:
         caster = RayCaster(mesh)
         tiles = []
