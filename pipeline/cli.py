@@ -26,7 +26,6 @@ import re
 import sys
 import tempfile
 import time
-from importlib.metadata import entry_points
 from pathlib import Path
 
 from .dag import DagError, load_dag, suggest
@@ -407,6 +406,8 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_pull)
 
     if plugins:
+        from importlib.metadata import entry_points
+
         for ep in entry_points(group="gloss.commands"):
             ep.load()(sub, store_opt)
     return parser

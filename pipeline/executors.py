@@ -7,12 +7,14 @@ The interface is small on purpose: `slots` (the CPUs its runs may use at once: -
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Protocol
+from concurrent.futures import Future
+from typing import TYPE_CHECKING, Protocol
 
 from .worker import RunResult, RunSpec, execute
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 
 class Executor(Protocol):
@@ -53,7 +55,8 @@ class InlineExecutor:
 
 
 class LocalExecutor:
-    """A pool of `jobs` worker processes on this machine (spawned, so no state is inherited)."""
+    """A pool of `jobs` worker processes on this machine (spawned, so no state is inherited),
+    started at the first submit: a run with nothing to compute starts no process."""
 
     on_this_machine = True
 
@@ -61,20 +64,27 @@ class LocalExecutor:
         if jobs < 1:
             raise ValueError(f"--jobs must be at least 1, got {jobs}")
         self.slots = jobs
-        self._context = multiprocessing.get_context("spawn")
-        self._pool = ProcessPoolExecutor(jobs, mp_context=self._context)
+        self._pool: ProcessPoolExecutor | None = None
 
     def submit(self, spec: RunSpec) -> Future[RunResult]:
+        if self._pool is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(self.slots,
+                                             mp_context=multiprocessing.get_context("spawn"))
         return self._pool.submit(execute, spec)
 
     def restart(self) -> None:
-        """Replace the pool once it is broken (a worker was killed); a healthy pool is kept."""
-        if getattr(self._pool, "_broken", False):
+        """Drop the pool once it is broken (a worker was killed): the next submit starts a new
+        one; a healthy pool is kept."""
+        if self._pool is not None and getattr(self._pool, "_broken", False):
             self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = ProcessPoolExecutor(self.slots, mp_context=self._context)
+            self._pool = None
 
     def shutdown(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def make_executor(kind: str, jobs: int, ray_address: str | None = None) -> Executor:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import stat
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,9 +76,9 @@ class StatCache:
 
     def digest(self, path: Path) -> str:
         path = Path(os.path.abspath(path))
-        if path.is_dir():
-            return self.digest_dir(path)
         st = path.stat()
+        if stat.S_ISDIR(st.st_mode):
+            return self.digest_dir(path)
         sig = [st.st_ino, st.st_size, st.st_mtime_ns]
         entries = self._load()
         key = str(path)

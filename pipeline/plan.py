@@ -13,7 +13,6 @@ upstream re-run whose output is byte-identical changes no downstream key (early 
 from __future__ import annotations
 
 import functools
-import graphlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,6 +96,7 @@ def build_plan(dag: Dag, targets: list[str] | None = None, meshes: list[str] | N
             raise PlanError(f"no mesh {m!r} in {dag.path.name}; {suggest(m, dag.mesh_ids)}"
                             f"meshes: {', '.join(dag.mesh_ids[:20])}")
     nodes: dict[str, Node] = {}
+    order: list[Node] = []  # each node after its dependencies (depth-first post-order)
     mesh_sets: dict[str, set[str]] = {}  # instance -> the meshes it runs for (fast membership)
 
     def get(instance: str, mesh_id: str | None) -> Node | None:
@@ -130,6 +130,7 @@ def build_plan(dag: Dag, targets: list[str] | None = None, meshes: list[str] | N
                     raise PlanError(f"{node_id}: input {input_name!r} needs {wire} for mesh "
                                     f"{wire.mesh or mesh_id!r}, which that instance does not run")
                 node.deps[input_name] = dep
+        order.append(node)
         return node
 
     names = targets or list(dag.instances)
@@ -143,8 +144,6 @@ def build_plan(dag: Dag, targets: list[str] | None = None, meshes: list[str] | N
             for m in dag.instance_meshes(name):
                 if not meshes or m in meshes:
                     get(name, m)
-    graph = {n: set(n.upstream()) for n in nodes.values()}
-    order = list(graphlib.TopologicalSorter(graph).static_order())
     return Plan(dag, order)
 
 

@@ -14,12 +14,13 @@ POLL_S seconds) and the display says who holds them.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import graphlib
 import time
 from collections import deque
 from collections.abc import Iterable
-from concurrent.futures import FIRST_COMPLETED, Future, wait
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, Future, wait
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +37,20 @@ if TYPE_CHECKING:
     from .remote import Remote
 
 POLL_S = 0.5  # how often the driver looks at finished runs, progress and free machine slots
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """Building the plan, reading the DAG's record and restoring cached runs allocate many
+    objects and free none, so the cyclic garbage collector finds nothing there: pausing it
+    takes a quarter off a no-op re-run of 9000 runs."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 @dataclass
@@ -85,7 +100,9 @@ class Runner:
         `remote`: a read-through cache that runs missing from the store are restored from."""
         self.dag, self.store, self.executor = dag, store, executor
         self.machine, self.remote = machine, remote
-        self.plan: Plan = build_plan(dag, targets, meshes)
+        with _gc_paused():
+            self.plan: Plan = build_plan(dag, targets, meshes)
+            self.state = store.read_dag_state(dag.name)
         self.force = set(force)
         unknown = self.force - set(dag.instances)
         if unknown:
@@ -95,7 +112,6 @@ class Runner:
         self.display = display or QuietDisplay()
         self.echo_log, self.pinned = echo_log, pinned
         self.keys = KeyMaker(dag, store)
-        self.state = store.read_dag_state(dag.name)
 
     # --- shared resolution ---------------------------------------------------------------
     def _restore(self, node: Node, discard: bool = True) -> bool:
@@ -138,18 +154,17 @@ class Runner:
     # --- status --------------------------------------------------------------------------
     def status(self) -> list[NodeStatus]:
         """What a run would do, per node; reads the store and changes nothing in it."""
-        out = []
-        for node in self.plan.nodes:
-            waiting = [d for d in node.upstream() if d.outputs is None]
-            if waiting:
-                names = sorted({d.instance.name for d in waiting})
-                out.append(NodeStatus(node, "will-run", [f"upstream {', '.join(names)} will run"]))
-                continue
-            if self._restore(node, discard=False):
-                out.append(NodeStatus(node, "cached", []))
-                continue
-            out.append(NodeStatus(node, "will-run", self._reasons(node)))
-        return out
+        with _gc_paused():
+            return [self._status(node) for node in self.plan.nodes]
+
+    def _status(self, node: Node) -> NodeStatus:
+        waiting = [d for d in node.upstream() if d.outputs is None]
+        if waiting:
+            names = sorted({d.instance.name for d in waiting})
+            return NodeStatus(node, "will-run", [f"upstream {', '.join(names)} will run"])
+        if self._restore(node, discard=False):
+            return NodeStatus(node, "cached", [])
+        return NodeStatus(node, "will-run", self._reasons(node))
 
     def _reasons(self, node: Node) -> list[str]:
         if node.instance.name in self.force:
@@ -235,11 +250,12 @@ class Runner:
             # restored: on a re-run that is most of them, and they need no scheduling. What
             # is left is scheduled as before, with its restored upstream runs done already.
             left: list[Node] = []
-            for node in self.plan.nodes:
-                if all(d.state == "restored" for d in node.upstream()) and self._restore(node):
-                    self.display.node_done(node)
-                else:
-                    left.append(node)
+            with _gc_paused():
+                for node in self.plan.nodes:
+                    if all(d.state == "restored" for d in node.upstream()) and self._restore(node):
+                        self.display.node_done(node)
+                    else:
+                        left.append(node)
             sorter = graphlib.TopologicalSorter(
                 {n: {d for d in n.upstream() if d.state != "restored"} for n in left})
             sorter.prepare()
@@ -305,7 +321,7 @@ class Runner:
                     isolating.discard(key)
                     try:
                         result: RunResult = future.result()
-                    except BrokenProcessPool:
+                    except BrokenExecutor:  # the local pool's worker died
                         self.executor.restart()
                         if key not in retried:
                             retried.add(key)

@@ -45,7 +45,10 @@ class Env:
         return self.dag_path
 
     def runner(self, **kw) -> Runner:
-        return Runner(load_dag(self.dag_path), self.store, InlineExecutor(), **kw)
+        return self.runner_with(InlineExecutor(), **kw)
+
+    def runner_with(self, executor, **kw) -> Runner:
+        return Runner(load_dag(self.dag_path), self.store, executor, **kw)
 
     def run(self, **kw):
         return self.runner(**kw).run()

@@ -8,7 +8,7 @@ import sys
 import textwrap
 
 from pipeline.dag import load_dag
-from pipeline.executors import InlineExecutor
+from pipeline.executors import InlineExecutor, LocalExecutor
 from pipeline.runner import Runner
 
 ALL = {f"{s}@{m}" for s in ("source", "double", "length", "tail") for m in ("a", "b")}
@@ -23,6 +23,19 @@ def test_first_run_computes_everything_second_run_nothing(env):
     assert (second.ran, second.restored) == (0, 8)
     manifests = list((env.store.root / "runs").glob("*/*.json"))
     assert len(manifests) == 8
+
+
+def test_a_no_op_rerun_starts_no_worker_process(env):
+    first = LocalExecutor(2)
+    try:
+        assert env.runner_with(first).run().ran == 8
+    finally:
+        first.shutdown()
+    second = LocalExecutor(2)
+    summary = env.runner_with(second).run()
+    assert (summary.ran, summary.restored) == (0, 8)
+    assert second._pool is None  # the pool (and its processes) start at the first submit
+    second.shutdown()
 
 
 def test_param_change_reruns_stage_and_descendants_only(env):
