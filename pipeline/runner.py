@@ -42,8 +42,8 @@ POLL_S = 0.5  # how often the driver looks at finished runs, progress and free m
 @contextlib.contextmanager
 def _gc_paused():
     """Building the plan, reading the DAG's record and restoring cached runs allocate many
-    objects and free none, so the cyclic garbage collector finds nothing there: pausing it
-    takes a quarter off a no-op re-run of 9000 runs."""
+    objects that all stay alive, so cyclic collections there find nothing and only cost time
+    (decoding the 3.5 MB record of 9000 runs: 0.053 s with the collector on, 0.036 s off)."""
     enabled = gc.isenabled()
     gc.disable()
     try:

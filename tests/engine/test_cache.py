@@ -32,10 +32,20 @@ def test_a_no_op_rerun_starts_no_worker_process(env):
     finally:
         first.shutdown()
     second = LocalExecutor(2)
-    summary = env.runner_with(second).run()
-    assert (summary.ran, summary.restored) == (0, 8)
-    assert second._pool is None  # the pool (and its processes) start at the first submit
-    second.shutdown()
+    try:
+        summary = env.runner_with(second).run()
+        assert (summary.ran, summary.restored) == (0, 8)
+        assert second._pool is None  # the pool (and its processes) start at the first submit
+    finally:
+        second.shutdown()
+
+
+def test_the_plan_lists_every_run_after_the_runs_it_reads(env):
+    plan = env.runner().plan
+    position = {node.id: i for i, node in enumerate(plan.nodes)}
+    assert set(position) == ALL
+    for node in plan.nodes:
+        assert all(position[dep.id] < position[node.id] for dep in node.upstream())
 
 
 def test_param_change_reruns_stage_and_descendants_only(env):
@@ -167,6 +177,9 @@ def test_instances_aggregates_cross_mesh_and_optional_inputs(env):
     assert read("tail@b", "out").endswith(" None")  # optional input absent
     manifest = env.store.read_manifest(nodes["length@b"].key)
     assert manifest["inputs"]["data"]["source"] == "triple@a.data"
+    position = {n.id: i for i, n in enumerate(summary.nodes)}  # the plan's order
+    for n in summary.nodes:  # aggregates and cross-mesh inputs come after what they read
+        assert all(position[d.id] < position[n.id] for d in n.upstream())
 
 
 def test_seed_derives_from_dag_seed_mesh_and_stage(env):
