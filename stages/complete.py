@@ -4,7 +4,11 @@ From the view's back-projected partial texture: a reference brush over its known
 cameras over the whole surface chosen greedily (each overlapping completed texture by at least
 `min_overlap`, adding the most new texture, no two targets of a batch overlapping), batches of
 targets and references through the trained model with synchronised diffusion, predictions
-back-projected into still-empty texels, seams dilated and holes filled. `passes` such
+back-projected into still-empty texels, seams dilated and holes filled. For a model trained
+with a geometry prior, the targets' holes show the `surface_knn` fill of the partial texture
+(`prior: surface`: every unseen texel the mean colour of the known texels of nearest curvature
+and occlusion; on the benchmark +0.32 dB and +0.03 SSIM over the brush's geometry prior the
+model was trained with) or, with `prior: geometry`, that geometry prior. `passes` such
 completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
 posterior mean (on the benchmark 4 passes gave +0.0-0.5 dB and +0.01-0.04 SSIM over one, for
 less detail). The model may come from another mesh (transfer: wire `model` to
@@ -60,6 +64,11 @@ class CompleteParams(Params):
     camera_density: float = Field(4.0, gt=0.0, description="candidate views per surface point")
     camera_distance: float = Field(0.25, gt=0.0, description="local camera distance (paper)")
     dilation: int = Field(2, ge=0, description="texel rings of final seam dilation")
+    prior: Literal["surface", "geometry"] = Field(
+        "surface", description="what the holes of the targets show, for a model trained with a "
+        "geometry prior: the surface_knn fill of the known texels (mean colour of the known "
+        "texels of nearest curvature and occlusion), or the mean of the brush patches of "
+        "nearest geometry (what training shows)")
     colour_correction: Literal["none", "reinhard", "polynomial"] = Field(
         "none", description="correct predicted colours per batch against its known colours "
         "(polynomial needs anchor_known false)")
@@ -108,6 +117,8 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
     from stages.apps.sync import sampling_settings
+    from stages.baselines.surface import SurfaceData
+    from stages.baselines.surface_knn import surface_knn_fill
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.mesh_artifact import load_prepared
@@ -153,6 +164,10 @@ def complete(ctx: Context[CompleteParams]) -> None:
     reference = view_reference(mesh, caster, camera, texture, alpha)
     describe = make_descriptor(p.vgg_weights, p.device)
     texels = texel_map(mesh, size)
+    prior = None
+    if p.prior == "surface" and model.config.geometry_prior:
+        prior = surface_knn_fill(texture, alpha > 0, SurfaceData(mesh, texels.raster),
+                                 rng=np.random.default_rng(ctx.seed)).astype(np.float32)
     results, batches, relaxed = [], 0, 0
     for i in range(p.passes):
         brush = brush_from_view(mesh, caster, texture, alpha, partial.face_weights, reference,
@@ -164,7 +179,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
                      sum(len(b) for b in plan.batches), plan.relaxed)
         desc = f"completion pass {i + 1}/{p.passes}: batches"
         results.append(complete_texture(
-            plan, mesh, caster, texture, reference_pool(brush, "albedo", describe), model,
+            plan, mesh, caster, texture, reference_pool(brush, "albedo", describe, prior), model,
             objective, torch.Generator().manual_seed(ctx.seed + i), settings, p.device,
             batch_progress(lambda n, desc=desc: ctx.progress(n, desc))))
         batches, relaxed = batches + len(plan.batches), relaxed + plan.relaxed
@@ -173,7 +188,8 @@ def complete(ctx: Context[CompleteParams]) -> None:
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
-                "relaxed": relaxed}
+                "relaxed": relaxed,
+                "prior": "none" if not model.config.geometry_prior else p.prior}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

@@ -1,17 +1,18 @@
 """Evaluate a test view's completion against simpler ways to fill the texture.
 
-On the same test view (its partial texture is what every method starts from): the completion
-of `complete`, the model ablations when the DAG has them as stage instances
+On the same test view (its partial texture is what every method starts from): the completion of
+`complete`, the model ablations when the DAG has them as stage instances
 (`complete_no_geometry`, `complete_per_patch`), and the baselines of `stages.baselines.registry`
 computed here: UV-space OpenCV Telea, FSR_FAST and nearest known texel, the mean known colour,
-and geometry_nn (each unseen patch copies the known patch of nearest local geometry; its cameras
-are seeded from the run's seed). Metrics (stages/metrics/protocol.py): patch-distribution
-distance over unseen regions (swd; swd_gt against ground truth), SSIM/PSNR over unseen texels
-and from the side opposite the test view, and the error on the known region; LPIPS, FID, CMMD
-and DreamSim when their ONNX networks are given. Output: metrics.json and an HTML report
-that opens with a one-line verdict (on how many metrics gloss is best, and which method is
-best most often; stages/metrics/ranking.py), then the reference view, each method from the
-opposite side, texture maps, the metrics table (the best of each column in bold, an arrow
+geometry_nn (each unseen patch copies the known patch of nearest local geometry; its cameras are
+seeded from the run's seed) and surface_knn (each unseen texel takes the mean colour of the
+known texels of nearest curvature and occlusion). Metrics (stages/metrics/protocol.py):
+patch-distribution distance over unseen regions (swd; swd_gt against ground truth), SSIM/PSNR
+over unseen texels and from the side opposite the test view, and the error on the known region;
+LPIPS, FID, CMMD and DreamSim when their ONNX networks are given. Output: metrics.json and an
+HTML report that opens with a one-line verdict (on how many metrics gloss is best, and which
+method is best most often; stages/metrics/ranking.py), then the reference view, each method from
+the opposite side, texture maps, the metrics table (the best of each column in bold, an arrow
 for the better direction) and plots, and a lit turntable of the result.
 """
 
@@ -23,8 +24,9 @@ from pydantic import Field
 
 from pipeline import Context, ExternalPath, Input, Params, stage
 
-BaselineName = Literal["telea", "fsr", "nearest", "mean_colour", "geometry_nn"]
-BASELINES: tuple[BaselineName, ...] = ("telea", "fsr", "nearest", "mean_colour", "geometry_nn")
+BaselineName = Literal["telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn"]
+BASELINES: tuple[BaselineName, ...] = ("telea", "fsr", "nearest", "mean_colour", "geometry_nn",
+                                       "surface_knn")
 TABLE_METRICS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite",
                  "psnr_opposite", "known_error")
 
@@ -32,7 +34,8 @@ TABLE_METRICS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite",
 class EvaluateParams(Params):
     baselines: tuple[BaselineName, ...] = Field(
         BASELINES, description="baselines computed on the same view (stages.baselines.registry): "
-        "UV-space Telea, FSR, nearest texel; mean known colour; geometry-matched patch copy")
+        "UV-space Telea, FSR, nearest texel; mean known colour; geometry-matched patch copy; "
+        "mean of the known texels of nearest curvature and occlusion")
     patches: int = Field(100, ge=4, description="patch cameras per region (paper: ~100)")
     patch_resolution: int = Field(256, ge=32, le=1024, description="patch side (paper: 256)")
     fsr_max_size: int = Field(512, ge=64, le=2048, description="FSR runs at most at this size")
@@ -94,7 +97,8 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     known = alpha > 0.5
     surface = SurfaceData(mesh, raster)
     options = {"fsr": {"max_size": p.fsr_max_size},
-               "geometry_nn": {"rng": np.random.default_rng(ctx.seed), "caster": caster}}
+               "geometry_nn": {"rng": np.random.default_rng(ctx.seed), "caster": caster},
+               "surface_knn": {"rng": np.random.default_rng(ctx.seed)}}
     for name in p.baselines:
         fill = METHODS[name]
         textures[name] = fill(texture, known, surface, **options.get(name, {})).astype(np.float32)

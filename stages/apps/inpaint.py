@@ -2,13 +2,15 @@
 the predictions back into texels.
 
 Per batch (paper 4.1-4.2): render the targets from the texture as completed so far (its known
-texels are the targets' given pixels), choose references from the brush for these targets, run
-targets and references through the model in one batch with synchronised diffusion, keep the
-targets' predictions, optionally correct their colours against the batch's known colours
-(`stages.apps.colour`: Reinhard statistics of the predicted pixels matched to the references'
-and targets' known pixels; or a polynomial map fitted on the targets' kept pixels, predicted vs
-given, which needs the kept pixels unanchored), and fuse them into texels by back-projection
-weight. What to do with the fused texels (write into empty ones, blend) is the caller's.
+texels are the targets' given pixels), choose references from the brush for these targets (and,
+for a model trained with a geometry prior, the targets' prior: the brush's patches of nearest
+geometry, or the render of the pool's prior texture), run targets and references through the
+model in one batch with synchronised diffusion, keep the targets' predictions, optionally
+correct their colours against the batch's known colours (`stages.apps.colour`: Reinhard
+statistics of the predicted pixels matched to the references' and targets' known pixels; or a
+polynomial map fitted on the targets' kept pixels, predicted vs given, which needs the kept
+pixels unanchored), and fuse them into texels by back-projection weight. What to do with the
+fused texels (write into empty ones, blend) is the caller's.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.patches import Patches, render_patches, to_patch_batch
 from stages.geometry.raycast import RayCaster
+from stages.geometry.texture import render_material
 
 if TYPE_CHECKING:
     import torch
@@ -62,6 +65,9 @@ class ReferencePool:
     features : descriptors of all brush patches
     colours  : (N, 3) float64 mean known colour of each patch in that channel
     describe : the descriptor used (targets are described the same way)
+    prior_texture : (T', T', 3) float texture of this mesh whose render the targets' holes show
+                    instead of the brush's geometry prior (`complete`'s `prior: surface`), or
+                    None
     """
 
     brush: Brush
@@ -69,6 +75,7 @@ class ReferencePool:
     features: Features
     colours: np.ndarray
     describe: Descriptor
+    prior_texture: np.ndarray | None = None
 
     @cached_property
     def prior(self) -> PriorSources:
@@ -99,9 +106,11 @@ class BatchOutput(NamedTuple):
 
 
 def reference_pool(
-    brush: Brush, channel: str = "albedo", describe: Descriptor = normal_statistics
+    brush: Brush, channel: str = "albedo", describe: Descriptor = normal_statistics,
+    prior_texture: np.ndarray | None = None,
 ) -> ReferencePool:
-    """Describe a brush's patches once for all batches of a fill or completion."""
+    """Describe a brush's patches once for all batches of a fill or completion
+    (`prior_texture`: see `ReferencePool`)."""
     if channel not in CHANNELS:
         raise ValueError(f"channel must be one of {CHANNELS}, got {channel!r}")
     if channel == "material" and brush.material is None:
@@ -116,6 +125,7 @@ def reference_pool(
         describe(brush.normals, brush.coverage),
         mean_known_colours(colour, brush.known),
         describe,
+        prior_texture,
     )
 
 
@@ -174,10 +184,16 @@ def inpaint_batch(
     ]
     fields = ("albedo", "known", "coverage", "normals", "positions")
     prior = {}
-    if k := model.config.geometry_prior:  # targets' holes show the brush's nearest geometry
-        same = pool.describe is normal_statistics  # the prior's descriptor, at its grid
-        features = described if same else normal_statistics(targets.normals, targets.coverage)
-        colour, weight = geometry_prior(features, pool.prior, k)
+    if k := model.config.geometry_prior:  # targets' holes show a texture made for them
+        if pool.prior_texture is not None:
+            colour = np.stack([render_material(g, pool.prior_texture).albedo
+                               for g in targets.gbuffers])
+            weight = targets.coverage
+        else:  # the brush's patches of nearest geometry
+            same = pool.describe is normal_statistics  # the prior's descriptor, at its grid
+            features = described if same else normal_statistics(targets.normals,
+                                                                targets.coverage)
+            colour, weight = geometry_prior(features, pool.prior, k)
         rest = (len(chosen), *weight.shape[1:])
         prior = {"prior": torch_nchw(np.concatenate([colour, np.zeros((*rest, 3))])),
                  "prior_weight": torch_nchw(np.concatenate([weight, np.zeros(rest)]))}

@@ -1,7 +1,8 @@
 """Completion baselines (stages.baselines): every method keeps the contract (known texels come
 back bit for bit, every texel is filled from known texels only, bad inputs say what to do), the
 UV-space inpaintings continue a smooth texture, mean_colour is the exact mean, and geometry_nn
-recovers a texture that follows the geometry far better than the mean or the nearest texel."""
+and surface_knn recover a texture that follows the geometry far better than the mean or the
+nearest texel."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
 from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
 from stages.baselines.surface import SurfaceData, surface_data
+from stages.baselines.surface_knn import surface_knn_fill
 from stages.baselines.uv_inpaint import fsr_fill, nearest_fill, nearest_known
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
@@ -28,9 +30,12 @@ UV_SPACE = ("telea", "fsr", "nearest")
 
 
 def _options(name: str, seed: int = 0) -> dict:
-    """Options a contract test passes: geometry_nn needs a generator (fewer cameras, for speed)."""
+    """Options a contract test passes: geometry_nn (fewer cameras, for speed) and surface_knn
+    need a generator."""
     if name == "geometry_nn":
         return {"rng": np.random.default_rng(seed), "sources": 64, "density": 2.0}
+    if name == "surface_knn":
+        return {"rng": np.random.default_rng(seed)}
     return {}
 
 
@@ -112,9 +117,9 @@ def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
 # -- the registry ----------------------------------------------------------------------------
 
 
-def test_registry_lists_all_five_and_evaluate_computes_them_by_default():
+def test_registry_lists_all_six_and_evaluate_computes_them_by_default():
     names = tuple(BASELINES)
-    assert names == ("telea", "fsr", "nearest", "mean_colour", "geometry_nn")
+    assert names == ("telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn")
     assert names == evaluate.BASELINES
     assert typing.get_args(evaluate.BaselineName) == names
     assert evaluate.EvaluateParams().baselines == names
@@ -276,3 +281,39 @@ def test_geometry_nn_rejects_bad_options(bumps):
                          rng=np.random.default_rng(0), sources=0)
     with pytest.raises(TypeError, match="rng"):
         geometry_nn_fill(bumps.partial, bumps.known, bumps.surface)
+
+
+# -- surface_knn -----------------------------------------------------------------------------
+
+
+def test_surface_knn_recovers_a_texture_that_follows_curvature(bumps):
+    # Measured at 96^2: surface_knn 31.0 dB (geometry_nn 22-23), mean colour 15.9, nearest 13.7:
+    # the colour is a function of convexity, which the features measure texel by texel.
+    completed = surface_knn_fill(bumps.partial, bumps.known, bumps.surface,
+                                 rng=np.random.default_rng(0))
+    psnr = {name: _psnr(fill(bumps.partial, bumps.known, bumps.surface), bumps.truth,
+                        bumps.unseen) for name, fill in (("mean", mean_colour_fill),
+                                                         ("nearest", nearest_fill))}
+    ours = _psnr(completed, bumps.truth, bumps.unseen)
+    assert ours > psnr["mean"] + 10.0 and ours > psnr["nearest"] + 12.0, (ours, psnr)
+    red = bumps.unseen & (bumps.truth[..., 0] > 0.6)
+    assert (completed[red][:, 0] > completed[red][:, 2]).mean() > 0.75
+
+
+def test_surface_knn_is_deterministic_and_k_counts_known_texels(bumps):
+    def fill(k, seed=0):
+        return surface_knn_fill(bumps.partial, bumps.known, bumps.surface,
+                                rng=np.random.default_rng(seed), k=k)
+
+    np.testing.assert_array_equal(fill(128), fill(128))
+    # k = every known texel: each unseen texel is the mean of them all (the mean colour fill)
+    everything = fill(int(bumps.known.sum()) + 10)
+    mean = bumps.partial[bumps.known].mean(axis=0, dtype=np.float64)
+    np.testing.assert_allclose(everything[bumps.unseen], np.broadcast_to(
+        mean, everything[bumps.unseen].shape), atol=1e-5)
+    # k = 1: every unseen texel copies one known texel's colour exactly
+    one = fill(1)
+    known_colours = {tuple(c) for c in bumps.partial[bumps.known].tolist()}
+    assert all(tuple(c) in known_colours for c in one[bumps.unseen].tolist())
+    with pytest.raises(ValueError, match="surface_knn needs k >= 1"):
+        fill(0)
