@@ -3,6 +3,8 @@ the true texture on the texels the view did not see."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -25,7 +27,7 @@ from stages.apps.complete import (
     seal_texture,
 )
 from stages.apps.coverage import CameraSettings
-from stages.apps.inpaint import reference_pool
+from stages.apps.inpaint import inpaint_batch, reference_pool
 from stages.metrics.image import psnr
 from stages.model.objective import make_objective
 from tests.apps.conftest import PATCH
@@ -189,3 +191,51 @@ def test_average_completions_refuses_nothing_and_mixed_sizes():
         average_completions([], np.ones((2, 2), bool))
     with pytest.raises(ValueError, match="one texture_size"):
         average_completions([one, big], np.ones((2, 2), bool))
+
+
+class _Recorder(OracleDenoiser):
+    """The oracle, as a model trained with a geometry prior, keeping the conditions it saw."""
+
+    def __init__(self, objective):
+        super().__init__(objective)
+        self.config = dataclasses.replace(self.config, geometry_prior=8)
+        self.seen = []
+
+    def encode_conditions(self, conditions):
+        self.seen.append(conditions)
+        return super().encode_conditions(conditions)
+
+
+@pytest.mark.parametrize("prior", ["surface", "geometry"])
+def test_the_targets_holes_show_the_pools_prior_texture_or_else_the_geometry_prior(ball, prior):
+    s = ball
+    plan = plan_completion(s.mesh, s.caster, s.texels, s.view.alpha, np.random.default_rng(0),
+                           SETTINGS)
+    batch = plan.batches[0]
+    cameras = [plan.cameras.cameras[c] for c in batch]
+    model = _Recorder(OBJECTIVE)
+    model.register(s.mesh, s.caster, cameras, s.texture)
+    brush = brush_from_view(s.mesh, s.caster, s.view.texture, s.view.alpha, s.view.face_weights,
+                            s.view.image, np.random.default_rng(1),
+                            PatchSampling(count=16, resolution=PATCH))
+    red = np.zeros_like(s.texture)
+    red[..., 0] = 0.9
+    pool = reference_pool(brush, prior_texture=red if prior == "surface" else None)
+    out = inpaint_batch(model, OBJECTIVE, s.mesh, s.caster, cameras,
+                        [plan.cameras.projections[c] for c in batch], s.view.texture,
+                        (s.view.alpha > 0).astype(np.float32), pool, 8, SETTINGS.diffusion,
+                        torch.Generator().manual_seed(0))
+    c = model.seen[0]
+    n = len(cameras)
+    holes = (c.keep[:n, 0] == 0) & (torch.from_numpy(out.targets.coverage) > 0)
+    assert holes.sum() > 100  # the targets have holes to fill
+    shown = c.masked_albedo[:n].permute(0, 2, 3, 1)[holes]
+    red_model_space = torch.tensor([0.8, -1.0, -1.0])
+    if prior == "surface":  # the render of the prior texture, exactly
+        assert torch.allclose(shown, red_model_space, atol=1e-5)
+    else:  # the brush's geometry prior: the ball's own colours, nowhere that red
+        assert (shown - red_model_space).abs().amax(dim=1).min() > 0.1
+    # the kept pixels show the texture either way
+    kept = c.keep[:n, 0] > 0
+    assert torch.allclose(c.masked_albedo[:n].permute(0, 2, 3, 1)[kept],
+                          2 * torch.from_numpy(out.targets.albedo)[kept] - 1, atol=1e-6)
