@@ -238,12 +238,17 @@ def geometry_nn(bumps) -> np.ndarray:
                             rng=np.random.default_rng(0))
 
 
-def test_geometry_nn_recovers_a_geometric_texture_far_better_than_mean_and_nearest(
-        bumps, geometry_nn):
-    # Measured at 96^2: geometry_nn 22.0-22.7 dB over 5 seeds, mean colour 15.9, nearest 13.7.
-    psnr = {name: _psnr(fill(bumps.partial, bumps.known, bumps.surface), bumps.truth,
+@pytest.fixture(scope="module")
+def psnr(bumps) -> dict[str, float]:
+    """PSNR over the unseen texels of the mean-colour and nearest-texel fills of `bumps`."""
+    return {name: _psnr(fill(bumps.partial, bumps.known, bumps.surface), bumps.truth,
                         bumps.unseen) for name, fill in (("mean", mean_colour_fill),
                                                          ("nearest", nearest_fill))}
+
+
+def test_geometry_nn_recovers_a_geometric_texture_far_better_than_mean_and_nearest(
+        bumps, geometry_nn, psnr):
+    # Measured at 96^2: geometry_nn 22.0-22.7 dB over 5 seeds, mean colour 15.9, nearest 13.7.
     ours = _psnr(geometry_nn, bumps.truth, bumps.unseen)
     assert ours > psnr["mean"] + 4.0 and ours > psnr["nearest"] + 6.0, (ours, psnr)
     # the bumps themselves come back: unseen texels that are red in the truth are mostly red
@@ -286,14 +291,11 @@ def test_geometry_nn_rejects_bad_options(bumps):
 # -- surface_knn -----------------------------------------------------------------------------
 
 
-def test_surface_knn_recovers_a_texture_that_follows_curvature(bumps):
+def test_surface_knn_recovers_a_texture_that_follows_curvature(bumps, psnr):
     # Measured at 96^2: surface_knn 31.0 dB (geometry_nn 22-23), mean colour 15.9, nearest 13.7:
     # the colour is a function of convexity, which the features measure texel by texel.
     completed = surface_knn_fill(bumps.partial, bumps.known, bumps.surface,
                                  rng=np.random.default_rng(0))
-    psnr = {name: _psnr(fill(bumps.partial, bumps.known, bumps.surface), bumps.truth,
-                        bumps.unseen) for name, fill in (("mean", mean_colour_fill),
-                                                         ("nearest", nearest_fill))}
     ours = _psnr(completed, bumps.truth, bumps.unseen)
     assert ours > psnr["mean"] + 10.0 and ours > psnr["nearest"] + 12.0, (ours, psnr)
     red = bumps.unseen & (bumps.truth[..., 0] > 0.6)
