@@ -7,7 +7,7 @@ targets and references through the trained model with synchronised diffusion, pr
 back-projected into still-empty texels, seams dilated and holes filled. For a model trained
 with a geometry prior, the targets' holes show the `surface_knn` fill of the partial texture
 (`prior: surface`: every unseen texel the mean colour of the known texels of nearest curvature
-and occlusion; on the benchmark +0.32 dB and +0.03 SSIM over the brush's geometry prior the
+and occlusion; on the benchmark +0.35 dB and +0.03 SSIM over the brush's geometry prior the
 model was trained with) or, with `prior: geometry`, that geometry prior. `passes` such
 completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
 posterior mean (on the benchmark 4 passes gave +0.0-0.5 dB and +0.01-0.04 SSIM over one, for

@@ -56,7 +56,18 @@ def spot(shared_meshes: Path) -> Scene:
 @pytest.fixture(scope="session")
 def tiny_model_folder(tmp_path_factory: pytest.TempPathFactory, ball: Scene) -> Path:
     """A tiny UNet (16 px patches) trained for a few steps on patches of the ball."""
-    config = tiny_config()
+    return _tiny_model(tmp_path_factory, ball)
+
+
+@pytest.fixture(scope="session")
+def tiny_prior_model_folder(tmp_path_factory: pytest.TempPathFactory, ball: Scene) -> Path:
+    """The same, recorded as a model trained with a geometry prior of 8 sources (so `complete`
+    shows it a prior in its targets' holes)."""
+    return _tiny_model(tmp_path_factory, ball, geometry_prior=8)
+
+
+def _tiny_model(tmp_path_factory: pytest.TempPathFactory, ball: Scene, **config: object) -> Path:
+    config = tiny_config(**config)
     torch.manual_seed(0)
     model = build_model(config)
     settings = TrainSettings(lr=1e-3)

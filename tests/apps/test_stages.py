@@ -54,6 +54,7 @@ def test_complete_writes_a_full_texture_and_a_preview(completed, upstream):
     assert fractions == pytest.approx(1.0) and cov["empty"] == 0.0
     assert cov["model"] > 0.5 and cov["view"] == "view-0002" and cov["relaxed"] == 0
     assert cov["passes"] == 4 and cov["batches"] >= 4
+    assert cov["prior"] == "none"  # the tiny model was trained without a geometry prior
     from stages.apps.coverage import texel_map
 
     mapped = texel_map(mesh, SIZE).mapped
@@ -74,6 +75,23 @@ def test_complete_passes_average_only_what_the_model_made(completed, upstream,
     assert one.coverage["passes"] == 1 and one.coverage["batches"] < four.coverage["batches"]
     assert np.abs(one.albedo - four.albedo)[known].max() < 1e-4  # 16-bit PNG rounding
     assert np.abs(one.albedo - four.albedo)[~known & (four.alpha > 0)].mean() > 1e-3
+
+
+def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
+        upstream, tiny_prior_model_folder, tmp_path):
+    inputs, _ = upstream
+    done = {}
+    for prior in ("surface", "geometry"):
+        params = CompleteParams(brush_patches=16, passes=1, prior=prior, **FAST)
+        done[prior] = read_texture_folder(_run(
+            complete, params, {**inputs, "model": tiny_prior_model_folder}, tmp_path,
+            prior)["texture"])
+        assert done[prior].coverage["prior"] == prior
+    known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
+                       srgb=False)[..., 0] > 0.5
+    a, b = done["surface"].albedo, done["geometry"].albedo
+    assert np.abs(a - b)[known].max() < 1e-4  # known texels kept either way
+    assert np.abs(a - b)[~known & (done["surface"].alpha > 0)].mean() > 1e-3  # the prior counts
 
 
 def test_complete_at_another_texture_size(upstream, tiny_model_folder, tmp_path):
