@@ -4,8 +4,12 @@ For each train and eval view (test views are kept for completion and evaluation)
 are sampled as in the paper — a face by that view's face weights, a point in it, up towards a
 random corner, a distance along the normal and a field of view from ranges — and rendered into
 patches of albedo, known-alpha, camera-frame normals and positions relative to the centre pixel.
-Cameras whose patch is mostly unknown are rejected and drawn again. Written as one WebDataset
-shard per view (format: stages/dataset/shards.py and the README), with a contact sheet.
+Cameras whose patch is mostly unknown are rejected and drawn again. Each patch also carries the
+surface prior its holes show in training: the view's partial texture filled by surface-feature
+nearest neighbours, every known texel predicted from known texels of other spatial blocks
+(`stages.baselines.surface_knn.held_out_prior`), rendered by the same camera. Written as one
+WebDataset shard per view (format: stages/dataset/shards.py and the README), with a contact
+sheet.
 """
 
 from __future__ import annotations
@@ -27,6 +31,9 @@ class BuildPatchesParams(Params):
                              "patch's covered pixels")
     reference_size: int = Field(64, ge=8, le=512, description="side of the downsampled "
                                 "reference view")
+    prior_block: float = Field(0.25, gt=0.0, description="side of the spatial blocks (unit-cube "
+                               "units) whose known texels the surface prior of a known texel "
+                               "may not use")
 
     @model_validator(mode="after")
     def _ranges(self) -> BuildPatchesParams:
@@ -47,12 +54,14 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     import cv2
     import numpy as np
 
+    from stages.baselines.surface import surface_data
+    from stages.baselines.surface_knn import held_out_prior, texel_features
     from stages.dataset.shards import write_index, write_view_shard
     from stages.figures import contact_sheet, save_png
     from stages.geometry.patches import render_patches
     from stages.geometry.raycast import RayCaster
     from stages.geometry.sampling import sample_local_cameras
-    from stages.geometry.uvraster import pad_gutters, rasterize_uv
+    from stages.geometry.uvraster import pad_gutters
     from stages.io.artifacts import index_views, read_split
     from stages.io.images import read_image
     from stages.io.mesh_artifact import load_prepared
@@ -61,7 +70,9 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     prepared = load_prepared(ctx.inputs["mesh"])
     mesh = prepared.mesh
     caster = RayCaster(mesh)
-    mapped = rasterize_uv(mesh, prepared.texture_size).mask
+    surface = surface_data(mesh, prepared.texture_size)
+    mapped = surface.mapped
+    features = texel_features(surface, ctx.rng)
     partial, delit = ctx.inputs["partial_textures"], ctx.inputs["delit_views"]
     available = set(index_views(partial))
     split = read_split(ctx.inputs["split"])
@@ -77,7 +88,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                                              ..., 0], mapped)
             weights = np.load(partial / view / "face_weights.npy")
             # 2. Local cameras inside the known region, rendered; mostly-unknown ones redrawn.
-            kept, metas = [], []
+            kept, metas, cameras = [], [], []
             for _attempt in range(8):
                 need = p.patches_per_view - len(metas)
                 if need <= 0 or weights.sum() <= 0:
@@ -90,6 +101,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                 for i in np.flatnonzero(good & (covered > 0))[:need]:
                     kept.append({f: getattr(patches, f)[i] for f in
                                  ("albedo", "known", "coverage", "normals", "positions")})
+                    cameras.append(cams.cameras[i])
                     metas.append({"camera": cams.cameras[i].to_dict(),
                                   "face": int(cams.faces[i]),
                                   "point": cams.points[i].tolist(),
@@ -102,7 +114,12 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                 continue
             stacked = {f: np.stack([k[f] for k in kept]) for f in kept[0]}
             stacked["albedo"] *= stacked["known"][..., None]
-            # 3. The reference view, downsampled, and the shard.
+            # 3. The surface prior of the view's partial texture, rendered by the same cameras.
+            prior = held_out_prior(texture, alpha > 0, surface, features, rng=ctx.rng,
+                                   block=p.prior_block)
+            stacked["prior"] = (render_patches(mesh, caster, cameras, prior).albedo
+                                * stacked["coverage"][..., None])
+            # 4. The reference view, downsampled, and the shard.
             view_albedo = read_image(delit / view / "albedo.png")[..., :3]
             reference = cv2.resize(view_albedo, (p.reference_size,) * 2,
                                    interpolation=cv2.INTER_AREA)
@@ -112,10 +129,11 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                                      reference)
             splits[name].append({"view": view, "shard": shard, "count": count})
             for i in range(min(4, count)):
-                tiles += [stacked["albedo"][i], stacked["known"][i] > 0, stacked["normals"][i]]
+                tiles += [stacked["albedo"][i], stacked["known"][i] > 0, stacked["prior"][i],
+                          stacked["normals"][i]]
     if not splits["train"]:
         raise RuntimeError("no training patches: check the partial textures and min_known")
     write_index(ctx.outputs["patch_shards"], splits, p.patch_size, p.reference_size)
-    save_png(ctx.outputs["contact_sheet"], contact_sheet(tiles, cols=12, tile=96))
+    save_png(ctx.outputs["contact_sheet"], contact_sheet(tiles, cols=16, tile=96))
     ctx.log.info("%d train and %d eval patches", sum(e["count"] for e in splits["train"]),
                  sum(e["count"] for e in splits["eval"]))

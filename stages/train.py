@@ -75,6 +75,10 @@ class TrainingParams(Params):
                                 "mean known albedo of this many patches of nearest geometry "
                                 "elsewhere (0: the patch's mean kept colour; the shipped bases "
                                 "were pretrained with 0)")
+    prior: Literal["surface", "geometry"] = Field(
+        "surface", description="with geometry_prior > 0, the prior the holes show in training: "
+        "the patches' stored surface prior (what complete shows by default) or that of "
+        "geometry_prior patches of nearest geometry (what fill shows)")
     # run
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
                                                    "available")
@@ -190,7 +194,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
         start, history = info.step, info.extra["history"]
         ctx.log.info("resumed from step %d", start)
     eval_set = [shards.batch(eval_split, ctx.seed + 1, i, p.batch_size, p.batch_selection,
-                             config.geometry_prior).to(device)
+                             config.geometry_prior, p.prior).to(device)
                 for i in range(p.eval_batches)]
 
     # 3. The loop.
@@ -199,7 +203,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     for step in range(start, p.steps):
         generator = tr.step_generator(ctx.seed, step)
         batch = shards.batch("train", ctx.seed, step, p.batch_size, p.batch_selection,
-                             config.geometry_prior).to(device)
+                             config.geometry_prior, p.prior).to(device)
         logs = tr.training_step(model, optimizer, ema, batch, objective, generator, settings,
                              image_loss)
         history["train"].append([step + 1, logs["loss"], logs["target_loss"],
@@ -224,7 +228,8 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     final = history["val"][-1]
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
             "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split,
-            "init": "scratch" if base is None else str(base)}
+            "init": "scratch" if base is None else str(base),
+            "prior": p.prior if config.geometry_prior else "none"}
     save_denoiser(ctx.outputs["model"], model, objective, training=info)
     _report(ctx.outputs["report"], model, shards, eval_split, objective, settings, history,
             info, ctx.seed, p, device)
@@ -246,7 +251,7 @@ def _report(folder, model, shards, eval_split, objective, settings, history, inf
         "val loss (EMA)": (val[:, 0], val[:, 2])}, title="training", xlabel="step",
         ylabel="loss")
     batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8), p.batch_selection,
-                         model.config.geometry_prior).to(device)
+                         model.config.geometry_prior, p.prior).to(device)
     rows = preview(model, batch, objective, step_generator(seed, -1), settings,
                    steps=p.preview_steps or objective.sampling_defaults[0])
     tiles, labels = [], []

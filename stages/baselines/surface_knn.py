@@ -18,6 +18,11 @@ curvature and occlusion it recovers it without any patch matching, and where it 
 texture of noise or stripes) it is a blurred mean. `complete` shows it in the holes of the
 model's targets (`prior: surface`). Keeps the baseline contract of `stages.baselines.surface`;
 `rng` draws the occlusion rays, so a fixed generator gives a fixed result.
+
+`held_out_prior` is the same regression as a training patch's prior (`build_patches`): it
+predicts the known texels too, each from the known texels outside its own spatial block
+(spatial-block cross-validation), so that a training hole's prior never saw its colour and comes
+from elsewhere on the surface, as a completion's unseen texels' prior does.
 """
 
 from __future__ import annotations
@@ -33,6 +38,14 @@ from stages.views.features import surface_features
 # Columns of `SurfaceFeatures.as_matrix()` used: convexity fine and coarse, occlusion. Adding
 # up-facing and height (world orientation) was worse on 3 of the benchmark's 3 meshes tried.
 _COLUMNS = [0, 1, 2]
+_CHUNK = 32768  # queries per k-d tree call
+
+
+def texel_features(surface: SurfaceData, rng: np.random.Generator) -> np.ndarray:
+    """(T, T, 3) float32 features of every mapped texel (convexity fine, coarse, occlusion;
+    0 at unmapped texels); `rng` draws the occlusion rays."""
+    per_vertex = surface_features(surface.mesh, rng).as_matrix()[:, _COLUMNS]
+    return interpolate(surface.raster, per_vertex)
 
 
 def surface_knn_fill(
@@ -53,23 +66,91 @@ def surface_knn_fill(
     returns : (T, T, 3) texture's dtype
     """
     texture, known = check_inputs(texture, known, surface)
-    if k < 1:
-        raise ValueError(f"surface_knn needs k >= 1 known texels per unknown texel, got {k}")
+    _check_k(k)
     mapped = surface.mapped
     source, target = known & mapped, mapped & ~known
     out = np.where(known[..., None], texture, 0.0)
     filled = known.copy()
     if source.any() and target.any():
-        per_vertex = surface_features(surface.mesh, rng).as_matrix()[:, _COLUMNS]
-        features = interpolate(surface.raster, per_vertex)
-        x = features[source]
-        mean, spread = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
-        tree = cKDTree((x - mean) / spread)
-        n = min(k, len(x))
-        _, nearest = tree.query((features[target] - mean) / spread, k=n)
-        colours = texture[source].astype(np.float64)
-        out[target] = colours[nearest.reshape(-1, n)].mean(axis=1)
+        features = texel_features(surface, rng)
+        out[target] = _knn_mean(features, texture, source, features[target], k)
         filled |= target
-    if not filled.all():
-        out = np.where(filled[..., None], out, nearest_known(out, filled))
-    return keep_known(texture, known, out)
+    return keep_known(texture, known, _pad(out, filled))
+
+
+def held_out_prior(
+    texture: np.ndarray,
+    known: np.ndarray,
+    surface: SurfaceData,
+    features: np.ndarray,
+    *,
+    rng: np.random.Generator,
+    k: int = 128,
+    block: float = 0.25,
+    folds: int = 6,
+) -> np.ndarray:
+    """The surface_knn prediction at every texel, each known texel predicted without the known
+    texels of its fold: the mesh's space is cut into cubes of side `block` (unit-cube units),
+    the cubes dealt at random into `folds` folds.
+
+    texture, known, surface : as `surface_knn_fill`
+    features : `texel_features(surface, rng)`, made once per mesh
+    rng      : deals the cubes into folds
+    returns  : (T, T, 3) float32; unmapped texels copy the nearest mapped one; a fold that
+               holds every known texel gets the mean known colour; zeros when none is known
+    """
+    texture, known = check_inputs(texture, known, surface)
+    _check_k(k)
+    if block <= 0 or folds < 2:
+        raise ValueError(f"held_out_prior needs block > 0 and folds >= 2, got block={block}, "
+                         f"folds={folds}")
+    mapped = surface.mapped
+    source = known & mapped
+    out = np.zeros(texture.shape, dtype=np.float32)
+    if not source.any():
+        return out
+    cells = np.floor(interpolate(surface.raster, surface.mesh.vertices)[source] / block)
+    _, cell = np.unique(cells.astype(np.int64), axis=0, return_inverse=True)
+    fold = (rng.permutation(cell.max() + 1) % folds)[cell.reshape(-1)]
+    rows, cols = np.nonzero(source)
+    predicted = np.zeros((len(rows), 3), dtype=np.float32)
+    for f in np.unique(fold):
+        inside = fold == f
+        rest = source.copy()
+        rest[rows[inside], cols[inside]] = False
+        if not rest.any():  # every known texel in one fold: nothing is held out
+            predicted[inside] = texture[source].mean(axis=0)
+            continue
+        predicted[inside] = _knn_mean(features, texture, rest,
+                                      features[rows[inside], cols[inside]], k)
+    out[source] = predicted
+    target = mapped & ~source
+    if target.any():
+        out[target] = _knn_mean(features, texture, source, features[target], k)
+    return _pad(out, mapped)
+
+
+def _check_k(k: int) -> None:
+    if k < 1:
+        raise ValueError(f"surface_knn needs k >= 1 known texels per unknown texel, got {k}")
+
+
+def _knn_mean(features: np.ndarray, texture: np.ndarray, source: np.ndarray,
+              queries: np.ndarray, k: int) -> np.ndarray:
+    """(n, 3) mean colour of the `k` texels of `source` nearest each of the (n, 3) feature
+    `queries`, in the features standardised over `source` (a k-d tree, exact)."""
+    x = features[source]
+    mean, spread = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
+    n = min(k, len(x))
+    tree, colours = cKDTree((x - mean) / spread), texture[source].astype(np.float64)
+    out = np.empty((len(queries), 3))
+    for start in range(0, len(queries), _CHUNK):  # bounds the (chunk, k, 3) gather
+        part = (queries[start:start + _CHUNK] - mean) / spread
+        _, nearest = tree.query(part, k=n)
+        out[start:start + _CHUNK] = colours[nearest.reshape(len(part), n)].mean(axis=1)
+    return out
+
+
+def _pad(out: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    """Texels outside `filled` copy the nearest filled one (`nearest_known`)."""
+    return out if filled.all() else np.where(filled[..., None], out, nearest_known(out, filled))

@@ -14,6 +14,9 @@ A shard holds one sample per patch, key "<view>_p<index>", with members
     normals.npy    (H, W, 3) float16, camera-frame unit normals (facing the camera = +Z)
     positions.npy  (H, W, 3) float16, position relative to the centre pixel's point, rotated
                    into the camera frame, world units of the unit-cube mesh
+    prior.npy      (H, W, 3) float16, the surface prior: the view's partial texture filled by
+                   `stages.baselines.surface_knn.held_out_prior` (known texels predicted from
+                   other spatial blocks), rendered like the albedo; 0 off the mesh
     meta.json      the local camera, its sampled face, point, distance and field of view
 and one sample "<view>_reference" with reference.npy, (r, r, 3) float16, the de-lit view
 downsampled (the batch's global condition). Tar entries carry a fixed time (0) and owner, so
@@ -25,10 +28,12 @@ function of (seed, step) only, so an interrupted training resumes exactly where 
 patches of the view at random (`selection="random"`), or an anchor patch at random and the
 patches of most similar local geometry that do not overlap it (`"geometry"`, `geometry_picks`):
 the batch a completion sees, targets with references chosen by geometry, so the batch attention
-and retrieval meet geometric matches in training too. With `prior=k` the batch carries the
-geometry prior of its patches (`stages.baselines.geometry_nn.geometry_prior`) from the view's
-other patches: none of the batch (their hidden pixels must not come back as another patch's
-prior) and none overlapping the patch, as a completion's brush lies apart from its targets.
+and retrieval meet geometric matches in training too. With `prior=k` the batch carries a prior
+for its patches' holes: `prior_kind="surface"` the stored surface prior (what `complete` shows by
+default), `"geometry"` the geometry prior (`stages.baselines.geometry_nn.geometry_prior`, what
+`fill` shows) of k of the view's other patches: none of the batch (their hidden pixels must not
+come back as another patch's prior) and none overlapping the patch, as a completion's brush lies
+apart from its targets.
 """
 
 from __future__ import annotations
@@ -47,14 +52,16 @@ import numpy as np
 from stages.apps.references import Features
 from stages.baselines.geometry_nn import PriorSources, geometry_prior, prior_sources
 
-FORMAT, VERSION = "gloss.patch_shards", 1
+FORMAT, VERSION = "gloss.patch_shards", 2
 FIELDS = {
     "albedo": ("float16", 3, "linear albedo, 0 where not known"),
     "known": ("uint8", 1, "{0, 1} ground truth exists"),
     "coverage": ("uint8", 1, "{0, 1} pixel hits the mesh"),
     "normals": ("float16", 3, "camera-frame unit normals, +Z faces the camera"),
     "positions": ("float16", 3, "relative to the centre pixel's point, camera frame"),
+    "prior": ("float16", 3, "surface prior: held-out surface_knn fill, 0 off the mesh"),
 }
+PRIOR_KINDS = ("surface", "geometry")
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -117,6 +124,7 @@ class ViewPatches:
     coverage: np.ndarray
     normals: np.ndarray
     positions: np.ndarray
+    prior: np.ndarray
     reference: np.ndarray
     metas: list[dict]
 
@@ -195,24 +203,30 @@ class PatchShards:
         return self._sources[shard]
 
     def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
-              prior: int = 0):
-        """The PatchBatch of `size` patches of one view at training step `step`, with the
-        geometry prior of `prior` sources per patch (0: none)."""
+              prior: int = 0, prior_kind: str = "surface"):
+        """The PatchBatch of `size` patches of one view at training step `step`, with a prior
+        in the holes when `prior` > 0 (`prior_kind` "surface": the stored one; "geometry": that
+        of `prior` source patches each)."""
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in {self.folder}: build_patches made none "
                              "for that split")
         rng = np.random.default_rng([seed, step])
         return self.view_batch(views[int(rng.integers(len(views)))]["shard"], rng, size,
-                               selection, prior)
+                               selection, prior, prior_kind)
 
     def view_batch(self, shard: str, rng: np.random.Generator, size: int, selection: str,
-                   prior: int):
+                   prior: int, prior_kind: str):
+        if prior_kind not in PRIOR_KINDS:
+            raise ValueError(f"unknown prior kind {prior_kind!r}: use one of {PRIOR_KINDS}")
         view = self.load_view(shard)
         picks = pick_patches(view, rng, size, selection)
         batch = self.patch_batch(view, picks)
         if not prior:
             return batch
+        if prior_kind == "surface":
+            return dataclasses.replace(batch, prior=torch_nchw(view.prior[picks]),
+                                       prior_weight=torch_nchw(view.coverage[picks]))
         sources = self.prior_sources(shard)
         target = Features(sources.features.vectors[picks], sources.features.valid[picks])
         colour, weight = geometry_prior(target, sources, prior, prior_allowed(view, picks))
@@ -261,13 +275,14 @@ class ShardSet:
         return [{**e, "mesh": m} for m, s in self.meshes.items() for e in s.views(split)]
 
     def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
-              prior: int = 0):
+              prior: int = 0, prior_kind: str = "surface"):
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in any of {len(self.meshes)} meshes' shards")
         rng = np.random.default_rng([seed, step])
         entry = views[int(rng.integers(len(views)))]
-        return self.meshes[entry["mesh"]].view_batch(entry["shard"], rng, size, selection, prior)
+        return self.meshes[entry["mesh"]].view_batch(entry["shard"], rng, size, selection, prior,
+                                                     prior_kind)
 
 
 SELECTIONS = ("random", "geometry")

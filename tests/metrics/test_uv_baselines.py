@@ -2,7 +2,7 @@
 back bit for bit, every texel is filled from known texels only, bad inputs say what to do), the
 UV-space inpaintings continue a smooth texture, mean_colour is the exact mean, and geometry_nn
 and surface_knn recover a texture that follows the geometry far better than the mean or the
-nearest texel."""
+nearest texel; surface_knn's held-out prior never lets a known texel see its own block."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
 from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
 from stages.baselines.surface import SurfaceData, surface_data
-from stages.baselines.surface_knn import surface_knn_fill
+from stages.baselines.surface_knn import held_out_prior, surface_knn_fill, texel_features
 from stages.baselines.uv_inpaint import fsr_fill, nearest_fill, nearest_known
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
@@ -319,3 +319,37 @@ def test_surface_knn_is_deterministic_and_k_counts_known_texels(bumps):
     assert all(tuple(c) in known_colours for c in one[bumps.unseen].tolist())
     with pytest.raises(ValueError, match="surface_knn needs k >= 1"):
         fill(0)
+
+
+def test_held_out_prior_predicts_each_block_without_its_own_colours(bumps, psnr):
+    features = texel_features(bumps.surface, np.random.default_rng(0))
+
+    def prior(partial, block=0.25):
+        return held_out_prior(partial, bumps.known, bumps.surface, features,
+                              rng=np.random.default_rng(1), block=block)
+
+    base = prior(bumps.partial)
+    assert base.shape == bumps.partial.shape and base.dtype == np.float32
+    assert np.isfinite(base).all() and base.min() >= 0.0 and base.max() <= 1.0
+    # Unseen texels: the plain surface_knn fill (same features, every known texel).
+    plain = surface_knn_fill(bumps.partial, bumps.known, bumps.surface,
+                             rng=np.random.default_rng(0))
+    np.testing.assert_allclose(base[bumps.unseen], plain[bumps.unseen], atol=1e-6)
+    # Known texels come from other blocks, yet the curvature law still recovers them.
+    held = _psnr(base, bumps.truth, bumps.known)
+    assert held > psnr["mean"] + 8.0, (held, psnr)
+    assert not np.allclose(base[bumps.known], bumps.partial[bumps.known], atol=1e-3)
+    # Repainting one block's known texels changes every block's prediction but its own.
+    positions = interpolate(bumps.surface.raster, bumps.surface.mesh.vertices)
+    cells = np.floor(positions / 0.25).astype(int)
+    rows, cols = np.nonzero(bumps.known)
+    cell = cells[rows[0], cols[0]]
+    inside = bumps.known & (cells == cell).all(axis=-1)
+    assert 0 < inside.sum() < bumps.known.sum() // 4
+    repainted = bumps.partial.copy()
+    repainted[inside] = [1.0, 0.0, 1.0]
+    moved = prior(repainted)
+    np.testing.assert_array_equal(moved[inside], base[inside])
+    assert not np.allclose(moved[bumps.known & ~inside], base[bumps.known & ~inside])
+    with pytest.raises(ValueError, match="block > 0 and folds >= 2"):
+        prior(bumps.partial, block=0.0)
