@@ -7,7 +7,10 @@ import json
 
 import numpy as np
 
-from stages.dataset.shards import PatchShards
+import pytest
+import torch
+
+from stages.dataset.shards import PatchShards, pick_patches, torch_nchw
 from stages.io.artifacts import read_cameras, read_split
 from stages.io.images import read_image
 from stages.io.mesh_artifact import load_prepared
@@ -84,6 +87,35 @@ def test_shards_are_readable_with_the_documented_shapes_and_frames(smoke_data):
     assert np.allclose(norms, 1, atol=2e-3)  # float16 storage
     known = view.known.sum(axis=(1, 2)) / np.maximum(view.coverage.sum(axis=(1, 2)), 1)
     assert known.min() >= 0.3  # min_known
+
+
+def test_each_patch_carries_a_held_out_surface_prior(smoke_data):
+    shards = PatchShards(smoke_data.path("build_patches", "patch_shards"))
+    shard = shards.views("train")[0]["shard"]
+    view = shards.load_view(shard)
+    prior, albedo = view.prior.astype(np.float32), view.albedo.astype(np.float32)
+    assert prior.shape == albedo.shape and np.isfinite(prior).all()
+    assert prior.min() >= 0.0 and prior.max() <= 1.0
+    assert (prior[view.coverage == 0] == 0).all() and prior[view.coverage > 0].max() > 0.05
+    # Held out: not the albedo it predicts (as a copy would be), yet nearer to it than the
+    # view's mean known colour.
+    known = view.known > 0
+    error = np.abs(prior - albedo)[known].mean()
+    mean_error = np.abs(albedo[known] - albedo[known].mean(axis=0)).mean()
+    assert 0.01 < error < mean_error, (error, mean_error)
+    # A surface batch shows the stored prior wherever the patch hits the mesh; a geometry
+    # batch the mean of its patches of nearest geometry.
+    picks = pick_patches(view, np.random.default_rng(0), 8, "random")
+    surface = shards.view_batch(shard, np.random.default_rng(0), 8, "random", 8, "surface")
+    assert torch.equal(surface.prior, torch_nchw(view.prior[picks]))
+    assert torch.equal(surface.prior_weight, torch_nchw(view.coverage[picks]))
+    geometry = shards.view_batch(shard, np.random.default_rng(0), 8, "random", 8, "geometry")
+    assert torch.equal(geometry.albedo, surface.albedo)
+    assert not torch.equal(geometry.prior, surface.prior)
+    assert shards.view_batch(shard, np.random.default_rng(0), 8, "random", 0, "surface"
+                             ).prior is None
+    with pytest.raises(ValueError, match="unknown prior kind 'nearest'"):
+        shards.batch("train", 7, 3, 8, prior=8, prior_kind="nearest")
 
 
 def test_a_batch_comes_from_one_view_and_depends_on_seed_and_step_only(smoke_data):
