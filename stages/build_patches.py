@@ -61,6 +61,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     from stages.geometry.patches import render_patches
     from stages.geometry.raycast import RayCaster
     from stages.geometry.sampling import sample_local_cameras
+    from stages.geometry.texture import render_material, texels_read
     from stages.geometry.uvraster import pad_gutters
     from stages.io.artifacts import index_views, read_split
     from stages.io.images import read_image
@@ -88,7 +89,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                                              ..., 0], mapped)
             weights = np.load(partial / view / "face_weights.npy")
             # 2. Local cameras inside the known region, rendered; mostly-unknown ones redrawn.
-            kept, metas, cameras = [], [], []
+            kept, metas, gbuffers = [], [], []
             for _attempt in range(8):
                 need = p.patches_per_view - len(metas)
                 if need <= 0 or weights.sum() <= 0:
@@ -101,7 +102,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                 for i in np.flatnonzero(good & (covered > 0))[:need]:
                     kept.append({f: getattr(patches, f)[i] for f in
                                  ("albedo", "known", "coverage", "normals", "positions")})
-                    cameras.append(cams.cameras[i])
+                    gbuffers.append(patches.gbuffers[i])
                     metas.append({"camera": cams.cameras[i].to_dict(),
                                   "face": int(cams.faces[i]),
                                   "point": cams.points[i].tolist(),
@@ -114,10 +115,12 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                 continue
             stacked = {f: np.stack([k[f] for k in kept]) for f in kept[0]}
             stacked["albedo"] *= stacked["known"][..., None]
-            # 3. The surface prior of the view's partial texture, rendered by the same cameras.
+            # 3. The surface prior of the view's partial texture where the patches read it,
+            #    rendered through their G-buffers.
             prior = held_out_prior(texture, alpha > 0, surface, features, rng=ctx.rng,
-                                   block=p.prior_block)
-            stacked["prior"] = (render_patches(mesh, caster, cameras, prior).albedo
+                                   block=p.prior_block,
+                                   where=texels_read(gbuffers, len(texture)))
+            stacked["prior"] = (np.stack([render_material(g, prior).albedo for g in gbuffers])
                                 * stacked["coverage"][..., None])
             # 4. The reference view, downsampled, and the shard.
             view_albedo = read_image(delit / view / "albedo.png")[..., :3]

@@ -28,6 +28,7 @@ from elsewhere on the surface, as a completion's unseen texels' prior does.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from stages.baselines.surface import SurfaceData, check_inputs, keep_known
@@ -88,6 +89,7 @@ def held_out_prior(
     k: int = 128,
     block: float = 0.25,
     folds: int = 6,
+    where: np.ndarray | None = None,
 ) -> np.ndarray:
     """The surface_knn prediction at every texel, each known texel predicted without the known
     texels of its fold: the mesh's space is cut into cubes of side `block` (unit-cube units),
@@ -96,6 +98,8 @@ def held_out_prior(
     texture, known, surface : as `surface_knn_fill`
     features : `texel_features(surface, rng)`, made once per mesh
     rng      : deals the cubes into folds
+    where    : (T, T) bool, the texels wanted (e.g. `texels_read` by some renders), or None for
+               all; the others are 0, which changes nothing at the wanted ones
     returns  : (T, T, 3) float32; unmapped texels copy the nearest mapped one; a fold that
                holds every known texel gets the mean known colour; zeros when none is known
     """
@@ -109,25 +113,32 @@ def held_out_prior(
     out = np.zeros(texture.shape, dtype=np.float32)
     if not source.any():
         return out
+    # The wanted texels, an unmapped one standing for the mapped texel its padding copies.
+    _, nearest = ndimage.distance_transform_edt(~mapped, return_indices=True)
+    wanted = np.zeros_like(mapped)
+    if where is None:
+        wanted |= mapped
+    else:
+        wanted[nearest[0][where], nearest[1][where]] = True
     cells = np.floor(interpolate(surface.raster, surface.mesh.vertices)[source] / block)
     _, cell = np.unique(cells.astype(np.int64), axis=0, return_inverse=True)
     fold = (rng.permutation(cell.max() + 1) % folds)[cell.reshape(-1)]
     rows, cols = np.nonzero(source)
-    predicted = np.zeros((len(rows), 3), dtype=np.float32)
+    predict = wanted[rows, cols]
     for f in np.unique(fold):
         inside = fold == f
         rest = source.copy()
         rest[rows[inside], cols[inside]] = False
-        if not rest.any():  # every known texel in one fold: nothing is held out
-            predicted[inside] = texture[source].mean(axis=0)
+        inside &= predict
+        if not inside.any():
             continue
-        predicted[inside] = _knn_mean(features, texture, rest,
-                                      features[rows[inside], cols[inside]], k)
-    out[source] = predicted
-    target = mapped & ~source
+        at = rows[inside], cols[inside]
+        out[at] = (texture[source].mean(axis=0) if not rest.any()  # nothing to hold out
+                   else _knn_mean(features, texture, rest, features[at], k))
+    target = wanted & ~source
     if target.any():
         out[target] = _knn_mean(features, texture, source, features[target], k)
-    return _pad(out, mapped)
+    return np.where(mapped[..., None], out, out[nearest[0], nearest[1]])
 
 
 def _check_k(k: int) -> None:

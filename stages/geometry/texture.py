@@ -9,6 +9,7 @@ Two lookups share one bilinear kernel:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
@@ -111,6 +112,23 @@ def render_material(
 
     alpha_out = gbuffer.mask.astype(np.float32) if alpha_img is None else render(alpha_img)
     return MaterialImages(render(alb), alpha_out, None if mat is None else render(mat))
+
+
+def texels_read(gbuffers: Sequence[GBuffer], size: int) -> np.ndarray:
+    """(size, size) bool: the texels of a (size, size) texture that `render_material` of these
+    G-buffers may read (the 4 x 4 texels around each lookup of a covered pixel, a superset of
+    the bilinear 2 x 2, wrapped as `sample_texture` wraps)."""
+    read = np.zeros((size, size), dtype=bool)
+    offsets = np.arange(-1, 3)
+    for g in gbuffers:
+        uv = g.uv_samples[g.mask].reshape(-1, 2)
+        x = np.floor(uv[:, 0] * np.float32(size) - np.float32(0.5)).astype(np.int64)
+        y = np.floor((np.float32(1.0) - uv[:, 1]) * np.float32(size)
+                     - np.float32(0.5)).astype(np.int64)
+        rows = (y[:, None, None] + offsets[:, None]) % size
+        cols = (x[:, None, None] + offsets[None, :]) % size
+        read[rows, cols] = True
+    return read
 
 
 def _as_image(image: np.ndarray, name: str) -> np.ndarray:

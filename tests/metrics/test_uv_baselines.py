@@ -23,7 +23,9 @@ from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.patches import render_patches
 from stages.geometry.raycast import RayCaster
+from stages.geometry.sampling import sample_local_cameras
 from stages.geometry.shapes import bumpy_sphere
+from stages.geometry.texture import render_material, texels_read
 from stages.geometry.uvraster import UVRaster, interpolate
 
 UV_SPACE = ("telea", "fsr", "nearest")
@@ -353,3 +355,26 @@ def test_held_out_prior_predicts_each_block_without_its_own_colours(bumps, psnr)
     assert not np.allclose(moved[bumps.known & ~inside], base[bumps.known & ~inside])
     with pytest.raises(ValueError, match="block > 0 and folds >= 2"):
         prior(bumps.partial, block=0.0)
+
+
+def test_a_held_out_prior_made_only_where_patches_read_renders_the_same(bumps):
+    """build_patches predicts the prior only at the texels its patches' lookups read: their
+    renders equal those of the prior made everywhere, to the bit."""
+    mesh = bumps.surface.mesh
+    features = texel_features(bumps.surface, np.random.default_rng(0))
+    weights = np.ones(len(mesh.faces)) / len(mesh.faces)
+    cameras = sample_local_cameras(mesh, weights, 6, np.random.default_rng(2), (0.15, 0.35),
+                                   (0.4, 0.8), 16).cameras
+    patches = render_patches(mesh, RayCaster(mesh), cameras, bumps.partial)
+    read = texels_read(patches.gbuffers, 96)
+    assert 0 < read.sum() < 0.5 * read.size
+
+    def prior(where):
+        return held_out_prior(bumps.partial, bumps.known, bumps.surface, features,
+                              rng=np.random.default_rng(1), where=where)
+
+    full, part = prior(None), prior(read)
+    assert (part[~read] == 0).any() and not (full[~read] == 0).all()
+    for g in patches.gbuffers:
+        np.testing.assert_array_equal(render_material(g, part).albedo,
+                                      render_material(g, full).albedo)
