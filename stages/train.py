@@ -75,10 +75,10 @@ class TrainingParams(Params):
                                 "mean known albedo of this many patches of nearest geometry "
                                 "elsewhere (0: the patch's mean kept colour; the shipped bases "
                                 "were pretrained with 0)")
-    prior: Literal["surface", "geometry"] = Field(
-        "surface", description="with geometry_prior > 0, the prior the holes show in training: "
-        "the patches' stored surface prior (what complete shows by default) or that of "
-        "geometry_prior patches of nearest geometry (what fill shows)")
+    prior: Literal["mixed", "surface", "geometry"] = Field(
+        "mixed", description="with geometry_prior > 0, the prior the holes show in training: "
+        "the patches' stored surface prior (what complete shows by default), that of "
+        "geometry_prior patches of nearest geometry (what fill shows), or either per batch")
     # run
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
                                                    "available")

@@ -33,7 +33,7 @@ for its patches' holes: `prior_kind="surface"` the stored surface prior (what `c
 default), `"geometry"` the geometry prior (`stages.baselines.geometry_nn.geometry_prior`, what
 `fill` shows) of k of the view's other patches: none of the batch (their hidden pixels must not
 come back as another patch's prior) and none overlapping the patch, as a completion's brush lies
-apart from its targets.
+apart from its targets; `"mixed"` one of the two per batch, each with probability 1/2.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ FIELDS = {
     "positions": ("float16", 3, "relative to the centre pixel's point, camera frame"),
     "prior": ("float16", 3, "surface prior: held-out surface_knn fill, 0 off the mesh"),
 }
-PRIOR_KINDS = ("surface", "geometry")
+PRIOR_KINDS = ("surface", "geometry", "mixed")
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -206,7 +206,7 @@ class PatchShards:
               prior: int = 0, prior_kind: str = "surface"):
         """The PatchBatch of `size` patches of one view at training step `step`, with a prior
         in the holes when `prior` > 0 (`prior_kind` "surface": the stored one; "geometry": that
-        of `prior` source patches each)."""
+        of `prior` source patches each; "mixed": either, drawn per batch)."""
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in {self.folder}: build_patches made none "
@@ -224,6 +224,8 @@ class PatchShards:
         batch = self.patch_batch(view, picks)
         if not prior:
             return batch
+        if prior_kind == "mixed":
+            prior_kind = PRIOR_KINDS[int(rng.integers(2))]
         if prior_kind == "surface":
             return dataclasses.replace(batch, prior=torch_nchw(view.prior[picks]),
                                        prior_weight=torch_nchw(view.coverage[picks]))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-
 import pytest
 import torch
 
@@ -114,6 +113,16 @@ def test_each_patch_carries_a_held_out_surface_prior(smoke_data):
     assert not torch.equal(geometry.prior, surface.prior)
     assert shards.view_batch(shard, np.random.default_rng(0), 8, "random", 0, "surface"
                              ).prior is None
+    # mixed: the same patches, with one of the two priors per batch
+    drawn = []
+    for seed in range(8):
+        def batch(kind, seed=seed):
+            return shards.view_batch(shard, np.random.default_rng(seed), 8, "random", 8, kind)
+        mixed, alone = batch("mixed"), {k: batch(k) for k in ("surface", "geometry")}
+        (kind,) = [k for k, b in alone.items() if torch.equal(b.prior, mixed.prior)]
+        assert torch.equal(mixed.albedo, alone[kind].albedo)
+        drawn.append(kind)
+    assert set(drawn) == {"surface", "geometry"}, drawn
     with pytest.raises(ValueError, match="unknown prior kind 'nearest'"):
         shards.batch("train", 7, 3, 8, prior=8, prior_kind="nearest")
 

@@ -102,5 +102,5 @@ def test_killed_training_resumes_and_equals_uninterrupted(tmp_path):
     config = json.loads((Store(store).output_path(resumed["outputs"]["model"]) /
                          "config.json").read_text())
     assert config["model"]["channels"] == [8, 16] and config["model"]["patch_size"] == 16
-    assert config["training"]["prior"] == "surface"  # the default, with geometry_prior 8
+    assert config["training"]["prior"] == "mixed"  # the default, with geometry_prior 8
     assert torch.isfinite(next(iter(a.values()))).all()
