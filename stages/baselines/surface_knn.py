@@ -108,6 +108,9 @@ def held_out_prior(
     if block <= 0 or folds < 2:
         raise ValueError(f"held_out_prior needs block > 0 and folds >= 2, got block={block}, "
                          f"folds={folds}")
+    if where is not None and (np.shape(where) != known.shape or np.asarray(where).dtype != bool):
+        raise ValueError(f"where must be a (T, T) = {known.shape} bool mask of the texels "
+                         f"wanted, got {np.asarray(where).dtype} {np.shape(where)}")
     mapped = surface.mapped
     source = known & mapped
     out = np.zeros(texture.shape, dtype=np.float32)

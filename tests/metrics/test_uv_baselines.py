@@ -355,6 +355,10 @@ def test_held_out_prior_predicts_each_block_without_its_own_colours(bumps, psnr)
     assert not np.allclose(moved[bumps.known & ~inside], base[bumps.known & ~inside])
     with pytest.raises(ValueError, match="block > 0 and folds >= 2"):
         prior(bumps.partial, block=0.0)
+    for where in (np.ones((8, 8), bool), bumps.known.astype(np.uint8)):
+        with pytest.raises(ValueError, match=r"where must be a \(T, T\) = \(96, 96\) bool"):
+            held_out_prior(bumps.partial, bumps.known, bumps.surface, features,
+                           rng=np.random.default_rng(1), where=where)
 
 
 def test_a_held_out_prior_made_only_where_patches_read_renders_the_same(bumps):
