@@ -3,7 +3,9 @@
 For each train and eval view (test views are kept for completion and evaluation), local cameras
 are sampled as in the paper — a face by that view's face weights, a point in it, up towards a
 random corner, a distance along the normal and a field of view from ranges — and rendered into
-patches of albedo, known-alpha, camera-frame normals and positions relative to the centre pixel.
+patches of albedo, known-alpha, camera-frame normals and positions relative to the centre pixel,
+and the surface features of each pixel's point (`conditioning_features`, which a model with
+`surface_features` is conditioned on).
 Cameras whose patch is mostly unknown are rejected and drawn again. Each patch also carries the
 surface prior its holes show in training: the view's partial texture filled by surface-feature
 nearest neighbours, every known texel predicted from known texels of other spatial blocks
@@ -66,6 +68,7 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     from stages.io.artifacts import index_views, read_split
     from stages.io.images import read_image
     from stages.io.mesh_artifact import load_prepared
+    from stages.views.features import conditioning_features, surface_features
 
     p = ctx.params
     prepared = load_prepared(ctx.inputs["mesh"])
@@ -73,7 +76,8 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     caster = RayCaster(mesh)
     surface = surface_data(mesh, prepared.texture_size)
     mapped = surface.mapped
-    features = texel_features(surface, ctx.rng)
+    features = texel_features(surface, surface_features(mesh, ctx.rng))
+    conditioning = conditioning_features(mesh)
     partial, delit = ctx.inputs["partial_textures"], ctx.inputs["delit_views"]
     available = set(index_views(partial))
     split = read_split(ctx.inputs["split"])
@@ -96,12 +100,14 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
                     break
                 cams = sample_local_cameras(mesh, weights, 2 * need, ctx.rng, p.distance, p.fov,
                                             p.patch_size)
-                patches = render_patches(mesh, caster, cams.cameras, texture, alpha)
+                patches = render_patches(mesh, caster, cams.cameras, texture, alpha,
+                                         features=conditioning)
                 covered = patches.coverage.sum(axis=(1, 2))
                 good = patches.known.sum(axis=(1, 2)) >= p.min_known * np.maximum(covered, 1)
                 for i in np.flatnonzero(good & (covered > 0))[:need]:
                     kept.append({f: getattr(patches, f)[i] for f in
-                                 ("albedo", "known", "coverage", "normals", "positions")})
+                                 ("albedo", "known", "coverage", "normals", "positions",
+                                  "features")})
                     gbuffers.append(patches.gbuffers[i])
                     metas.append({"camera": cams.cameras[i].to_dict(),
                                   "face": int(cams.faces[i]),

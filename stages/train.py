@@ -71,6 +71,11 @@ class TrainingParams(Params):
                                         "retrieval layer (colours of kept pixels read out by "
                                         "geometry); 0: none; default 4 (unet), 0 (sd)")
     geometry: bool = Field(True, description="condition on normals and positions")
+    surface_features: bool | None = Field(None, description="unet: also condition on the "
+                                          "surface features of each pixel (convexity fine and "
+                                          "coarse, occlusion, up-facing, height); a base without "
+                                          "them gets their input weights at zero; default: the "
+                                          "base's (from scratch: false)")
     geometry_prior: int = Field(0, ge=0, description="fill the holes the model sees with the "
                                 "mean known albedo of this many patches of nearest geometry "
                                 "elsewhere (0: the patch's mean kept colour; the shipped bases "
@@ -158,12 +163,14 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
         config = ModelConfig(backbone=p.backbone, sd_path=str(p.sd_path) if p.sd_path else None,
                              patch_size=shards.patch_size, channels=channels,
                              attention_resolutions=p.attention_resolutions or coarsest,
-                             geometry=p.geometry, retrieval_heads=p.retrieval_heads, **runtime)
+                             geometry=p.geometry, retrieval_heads=p.retrieval_heads,
+                             surface_features=bool(p.surface_features), **runtime)
     else:  # the base's architecture at this patch size; a differing setting is an error
         config = fine_tune_config(base, shards.patch_size, runtime, backbone=p.backbone,
                                   geometry=p.geometry, channels=p.channels,
                                   attention_resolutions=p.attention_resolutions,
-                                  retrieval_heads=p.retrieval_heads)
+                                  retrieval_heads=p.retrieval_heads,
+                                  surface_features=p.surface_features)
     settings = tr.TrainSettings(lr=p.lr, weight_decay=p.weight_decay, ema_decay=p.ema_decay,
                              grad_clip=p.grad_clip, image_loss_weight=p.image_loss_weight,
                              image_loss_max_t=p.image_loss_max_t, precision=p.precision,

@@ -20,8 +20,9 @@ Material channels are packed as RGB = (metallic, roughness, 0) (paper 4.3) and c
 same model as albedo.
 
 The brush artifact is a folder (this module's only file I/O, with `read_material_folder`):
-    patches.npz  arrays albedo, known, coverage, normals, positions, reference (+ material),
-                 uncompressed, fixed member order and timestamps (same brush, same bytes)
+    patches.npz  arrays albedo, known, coverage, normals, positions, reference, features
+                 (+ material), uncompressed, fixed member order and timestamps (same brush,
+                 same bytes)
     brush.json   {"format": "gloss.brush", "version": 1, "source", "count", "resolution",
                   "has_material", "info"}
 """
@@ -44,6 +45,7 @@ from stages.geometry.patches import KNOWN_THRESHOLD, Patches, render_patches
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.sampling import sample_global_cameras, sample_local_cameras
 from stages.geometry.texture import render_material
+from stages.views.features import conditioning_features
 
 FORMAT = "gloss.brush"
 VERSION = 1
@@ -99,6 +101,8 @@ class Brush:
     positions : (N, H, W, 3) positions relative to the anchor pixel, camera frame
     reference : (h, w, 3) linear full reference image for the global embedding
     material  : (N, H, W, 3) packed (metallic, roughness, 0), or None
+    features  : (N, H, W, 5) surface features of the source mesh (`conditioning_features`), or
+                None (a brush written before they were stored)
     source    : "view", "material" or "mesh"
     info      : JSON-ready notes on how the brush was made
     """
@@ -110,6 +114,7 @@ class Brush:
     positions: np.ndarray
     reference: np.ndarray
     material: np.ndarray | None = None
+    features: np.ndarray | None = None
     source: str = "view"
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -133,6 +138,14 @@ class Brush:
                     f"brush material must be (N, H, H, 3) = {(n, h, h, 3)}, got {material.shape}"
                 )
             object.__setattr__(self, "material", material)
+        if self.features is not None:
+            features = np.asarray(self.features, dtype=np.float32)
+            if features.ndim != 4 or features.shape[:3] != (n, h, h):
+                raise ValueError(
+                    f"brush features must be (N, H, H, F) = {(n, h, h)} + (F,), got "
+                    f"{features.shape}"
+                )
+            object.__setattr__(self, "features", features)
         reference = np.asarray(self.reference, dtype=np.float32)
         if reference.ndim != 3 or reference.shape[2] != 3:
             raise ValueError(f"brush reference must be (h, w, 3), got {reference.shape}")
@@ -164,6 +177,7 @@ class Brush:
             material=None if self.material is None else self.material[idx],
             gbuffers=[],
             cameras=[],
+            features=None if self.features is None else self.features[idx],
         )
 
 
@@ -399,8 +413,9 @@ def save_brush(folder: str | os.PathLike, brush: Brush) -> None:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     arrays = {name: getattr(brush, name) for name in (*_ARRAYS, "reference")}
-    if brush.material is not None:
-        arrays["material"] = brush.material
+    for name in ("material", "features"):
+        if getattr(brush, name) is not None:
+            arrays[name] = getattr(brush, name)
     write_npz(folder / "patches.npz", arrays)
     meta = {
         "format": FORMAT,
@@ -423,6 +438,7 @@ def load_brush(folder: str | os.PathLike) -> Brush:
     return Brush(
         **{name: arrays[name] for name in (*_ARRAYS, "reference")},
         material=arrays.get("material"),
+        features=arrays.get("features"),
         source=meta["source"],
         info=meta["info"],
     )
@@ -519,6 +535,7 @@ def _sample_brush(
             raise ValueError(f"alpha must be {tex.shape[:2]} like the texture, got {alpha.shape}")
     wanted = sampling.count * sampling.oversample
     levels = [min_known, *sorted((k for k in sampling.relax_known if k < min_known), reverse=True)]
+    features = conditioning_features(mesh)
     attempts: list[dict[str, Any]] = []
     for factor in (1.0, *sampling.relax_distance):
         # 1. Candidates at this distance, rendered until `count` pass the asked thresholds.
@@ -533,7 +550,7 @@ def _sample_brush(
             resolution=sampling.resolution,
         ).cameras
         patches, covered, known = _render_candidates(
-            mesh, caster, cameras, tex, alpha, material, sampling, min_known
+            mesh, caster, cameras, tex, alpha, material, features, sampling, min_known
         )
         # 2. The first min_known level any candidate passes (relaxed levels re-render them).
         for level in levels:
@@ -544,7 +561,7 @@ def _sample_brush(
             if level != min_known:
                 chosen = [cameras[i] for i in good[: sampling.count]]
                 patches, _, _ = _render_candidates(
-                    mesh, caster, chosen, tex, alpha, material, sampling, level
+                    mesh, caster, chosen, tex, alpha, material, features, sampling, level
                 )
             return _brush_of(
                 patches,
@@ -573,6 +590,7 @@ def _render_candidates(
     tex: np.ndarray,
     alpha: np.ndarray | None,
     material: np.ndarray | None,
+    features: np.ndarray,
     sampling: PatchSampling,
     min_known: float,
 ) -> tuple[list[tuple[Patches, np.ndarray]], np.ndarray, np.ndarray]:
@@ -583,7 +601,7 @@ def _render_candidates(
     kept = 0
     for start in range(0, len(cameras), sampling.count):
         chunk = cameras[start : start + sampling.count]
-        p = render_patches(mesh, caster, chunk, tex, alpha, material)
+        p = render_patches(mesh, caster, chunk, tex, alpha, material, features)
         covered.append(p.coverage.mean(axis=(1, 2)))
         known.append(p.known.sum(axis=(1, 2)) / np.maximum(p.coverage.sum(axis=(1, 2)), 1.0))
         good = np.flatnonzero((covered[-1] >= sampling.min_coverage) & (known[-1] >= min_known))
@@ -602,7 +620,8 @@ def _brush_of(
     info: dict[str, Any],
 ) -> Brush:
     """The first `count` passing patches as a brush; `info` gains the sampling's notes."""
-    take = {name: [] for name in ("albedo", "known", "coverage", "normals", "positions")}
+    take = {name: [] for name in ("albedo", "known", "coverage", "normals", "positions",
+                                  "features")}
     mats = []
     for p, good in patches:
         for name in take:

@@ -49,6 +49,7 @@ from stages.geometry.patches import KNOWN_THRESHOLD
 from stages.geometry.raycast import RayCaster
 from stages.geometry.texture import sample_texture
 from stages.geometry.uvraster import dilate
+from stages.views.features import conditioning_features
 
 if TYPE_CHECKING:
     import torch
@@ -235,6 +236,7 @@ def complete_texture(
     flat = np.where(filled[:, None], tex.reshape(t * t, 3), 0.0).astype(np.float32)
     source = np.where(filled, KNOWN, EMPTY).astype(np.uint8)
     seconds = {"render": 0.0, "diffusion": 0.0, "sync": 0.0, "backprojection": 0.0, "seal": 0.0}
+    features = conditioning_features(mesh) if model.config.surface_features else None
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,
@@ -251,6 +253,7 @@ def complete_texture(
             generator,
             device,
             settings.colour_correction,
+            features,
         )
         start = time.perf_counter()
         # back-projection into still-empty texels only

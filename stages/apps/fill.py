@@ -44,6 +44,7 @@ from stages.apps.inpaint import ReferencePool, inpaint_batch
 from stages.apps.sync import DiffusionSettings
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import RayCaster
+from stages.views.features import conditioning_features
 
 if TYPE_CHECKING:
     import torch
@@ -234,6 +235,7 @@ def fill_texture(
     written = np.zeros(t * t, dtype=bool)
     source = np.full(t * t, EMPTY, dtype=np.uint8)
     seconds = {"render": 0.0, "diffusion": 0.0, "sync": 0.0, "backprojection": 0.0, "seal": 0.0}
+    features = conditioning_features(mesh) if model.config.surface_features else None
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,
@@ -250,6 +252,7 @@ def fill_texture(
             generator,
             device,
             settings.colour_correction,
+            features,
         )
         start = time.perf_counter()
         texel = out.values.texels

@@ -144,6 +144,7 @@ def inpaint_batch(
     generator: torch.Generator,
     device: str = "cpu",
     colour_correction: str = "none",
+    features: np.ndarray | None = None,
 ) -> BatchOutput:
     """Inpaint the patches of `cameras` and fuse the predictions into texels.
 
@@ -154,6 +155,8 @@ def inpaint_batch(
     references           : references per batch (at most the brush's size)
     device               : torch device of `model`
     colour_correction    : "none", "reinhard" or "polynomial" (see the module docstring)
+    features             : (V, 5) `conditioning_features(mesh)`, needed by a model with
+                           `surface_features` (the brush then needs them too)
     """
     import torch
 
@@ -164,9 +167,21 @@ def inpaint_batch(
             f"brush patches are {pool.brush.resolution} px but the target cameras render "
             f"{cameras[0].height} px: make the brush with resolution={cameras[0].height}"
         )
+    fields = ("albedo", "known", "coverage", "normals", "positions")
+    if model.config.surface_features:
+        if features is None or pool.brush.features is None:
+            missing = "the mesh's" if features is None else "the brush's"
+            raise ValueError(
+                f"the model is conditioned on surface features and {missing} are not given: "
+                "pass features=conditioning_features(mesh), and make the brush again "
+                "(make_brush stores them)"
+            )
+        fields += ("features",)
+    else:
+        features = None
     start = time.perf_counter()
     # 1. Targets from the texture as far as it is known.
-    targets = render_patches(mesh, caster, cameras, texture, known)
+    targets = render_patches(mesh, caster, cameras, texture, known, features=features)
     # 2. References for these targets: geometry by NNFM, colour by the targets' known albedo.
     described = pool.describe(targets.normals, targets.coverage)
     chosen = select_references(
@@ -182,7 +197,6 @@ def inpaint_batch(
         to_patch_batch(targets, reference_image),
         to_patch_batch(pool.brush.patches(chosen), reference_image, pool.channel),
     ]
-    fields = ("albedo", "known", "coverage", "normals", "positions")
     prior = {}
     if k := model.config.geometry_prior:  # targets' holes show a texture made for them
         if pool.prior_texture is not None:

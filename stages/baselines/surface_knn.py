@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from stages.baselines.surface import SurfaceData, check_inputs, keep_known
 from stages.baselines.uv_inpaint import nearest_known
 from stages.geometry.uvraster import interpolate
-from stages.views.features import surface_features
+from stages.views.features import SurfaceFeatures, surface_features
 
 # Columns of `SurfaceFeatures.as_matrix()` used: convexity fine and coarse, occlusion. Adding
 # up-facing and height (world orientation) was worse on 3 of the benchmark's 3 meshes tried.
@@ -42,11 +42,10 @@ _COLUMNS = [0, 1, 2]
 _CHUNK = 32768  # queries per k-d tree call
 
 
-def texel_features(surface: SurfaceData, rng: np.random.Generator) -> np.ndarray:
+def texel_features(surface: SurfaceData, features: SurfaceFeatures) -> np.ndarray:
     """(T, T, 3) float32 features of every mapped texel (convexity fine, coarse, occlusion;
-    0 at unmapped texels); `rng` draws the occlusion rays."""
-    per_vertex = surface_features(surface.mesh, rng).as_matrix()[:, _COLUMNS]
-    return interpolate(surface.raster, per_vertex)
+    0 at unmapped texels) from the mesh's `surface_features`."""
+    return interpolate(surface.raster, features.as_matrix()[:, _COLUMNS])
 
 
 def surface_knn_fill(
@@ -73,7 +72,7 @@ def surface_knn_fill(
     out = np.where(known[..., None], texture, 0.0)
     filled = known.copy()
     if source.any() and target.any():
-        features = texel_features(surface, rng)
+        features = texel_features(surface, surface_features(surface.mesh, rng))
         out[target] = _knn_mean(features, texture, source, features[target], k)
         filled |= target
     return keep_known(texture, known, _pad(out, filled))
@@ -96,7 +95,7 @@ def held_out_prior(
     the cubes dealt at random into `folds` folds.
 
     texture, known, surface : as `surface_knn_fill`
-    features : `texel_features(surface, rng)`, made once per mesh
+    features : `texel_features(surface, surface_features(mesh, rng))`, made once per mesh
     rng      : deals the cubes into folds
     where    : (T, T) bool, the texels wanted (e.g. `texels_read` by some renders), or None for
                all; the others are 0, which changes nothing at the wanted ones

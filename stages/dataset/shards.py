@@ -17,6 +17,9 @@ A shard holds one sample per patch, key "<view>_p<index>", with members
     prior.npy      (H, W, 3) float16, the surface prior: the view's partial texture filled by
                    `stages.baselines.surface_knn.held_out_prior` (known texels predicted from
                    other spatial blocks), rendered like the albedo; 0 off the mesh
+    features.npy   (H, W, 5) float16, the surface features of the pixel's point
+                   (`stages.views.features.conditioning_features`: convexity fine and coarse,
+                   occlusion, up-facing, height, in [-1, 1]); 0 off the mesh
     meta.json      the local camera, its sampled face, point, distance and field of view
 and one sample "<view>_reference" with reference.npy, (r, r, 3) float16, the de-lit view
 downsampled (the batch's global condition). Tar entries carry a fixed time (0) and owner, so
@@ -52,7 +55,7 @@ import numpy as np
 from stages.apps.references import Features
 from stages.baselines.geometry_nn import PriorSources, geometry_prior, prior_sources
 
-FORMAT, VERSION = "gloss.patch_shards", 2
+FORMAT, VERSION = "gloss.patch_shards", 3
 FIELDS = {
     "albedo": ("float16", 3, "linear albedo, 0 where not known"),
     "known": ("uint8", 1, "{0, 1} ground truth exists"),
@@ -60,6 +63,7 @@ FIELDS = {
     "normals": ("float16", 3, "camera-frame unit normals, +Z faces the camera"),
     "positions": ("float16", 3, "relative to the centre pixel's point, camera frame"),
     "prior": ("float16", 3, "surface prior: held-out surface_knn fill, 0 off the mesh"),
+    "features": ("float16", 5, "surface features in [-1, 1] (conditioning_features)"),
 }
 PRIOR_KINDS = ("surface", "geometry", "mixed")
 
@@ -125,6 +129,7 @@ class ViewPatches:
     normals: np.ndarray
     positions: np.ndarray
     prior: np.ndarray
+    features: np.ndarray
     reference: np.ndarray
     metas: list[dict]
 
@@ -246,7 +251,7 @@ class PatchShards:
 
         return PatchBatch(albedo=nchw(view.albedo), known=nchw(view.known),
                           coverage=nchw(view.coverage), normals=nchw(view.normals),
-                          positions=nchw(view.positions),
+                          positions=nchw(view.positions), features=nchw(view.features),
                           reference=torch.from_numpy(np.ascontiguousarray(
                               view.reference.transpose(2, 0, 1))))
 

@@ -43,6 +43,8 @@ class Patches(NamedTuple):
     material  : (B, H, W, C) texture-mapped material channels, or None without a material texture
     gbuffers  : the B geometry buffers (face ids, UVs, depth: what back-projection needs)
     cameras   : the B cameras
+    features  : (B, H, W, F) per-vertex features interpolated to each pixel's hit point, or None
+                when none were given
     """
 
     albedo: np.ndarray
@@ -53,6 +55,7 @@ class Patches(NamedTuple):
     material: np.ndarray | None
     gbuffers: list[GBuffer]
     cameras: list[Camera]
+    features: np.ndarray | None = None
 
 
 def render_patches(
@@ -62,6 +65,7 @@ def render_patches(
     albedo_texture: np.ndarray | None = None,
     alpha_texture: np.ndarray | None = None,
     material_texture: np.ndarray | None = None,
+    features: np.ndarray | None = None,
 ) -> Patches:
     """Render patches of `mesh` from `cameras` (all of one square size).
 
@@ -72,6 +76,8 @@ def render_patches(
     alpha_texture    : (T, T) float in [0, 1] known-mask of the albedo texture, or None (all known)
     material_texture : (T', T', C) float material texture (metallic, roughness, 0 packed as RGB),
                        or None; it shares the albedo's known-mask
+    features         : (V, F) float per-vertex values (e.g. `conditioning_features`),
+                       interpolated to the pixel-centre hits, or None
     """
     cams = list(cameras)
     if not cams:
@@ -85,6 +91,11 @@ def render_patches(
     if alpha_texture is not None and albedo_texture is None:
         raise ValueError(
             "alpha_texture was given without albedo_texture: the known-mask belongs to a texture"
+        )
+    if features is not None and (np.ndim(features) != 2 or len(features) != len(mesh.vertices)):
+        raise ValueError(
+            f"features must be (V, F) with V = {len(mesh.vertices)} vertices of the mesh, got "
+            f"{np.shape(features)}: compute them on this mesh"
         )
     if albedo_texture is None:
         albedo_texture = np.zeros((1, 1, 3), dtype=np.float32)
@@ -111,7 +122,19 @@ def render_patches(
         material=None if material_texture is None else np.stack(material),
         gbuffers=gbuffers,
         cameras=cams,
+        features=None if features is None else np.stack(
+            [vertex_values(g, mesh.faces, features) for g in gbuffers]),
     )
+
+
+def vertex_values(gbuffer: GBuffer, faces: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(H, W, F) float32 per-vertex `values` (V, F) interpolated at each pixel's hit by its
+    barycentrics (the pixel-centre hit; 0 off the mesh)."""
+    out = np.zeros((*gbuffer.face_id.shape, values.shape[1]), dtype=np.float32)
+    hit = gbuffer.face_id >= 0
+    corners = values[faces[gbuffer.face_id[hit]]]  # (n, 3, F)
+    out[hit] = np.einsum("nj,njf->nf", gbuffer.bary[hit], corners)
+    return out
 
 
 def to_patch_batch(patches: Patches, reference: np.ndarray, channel: str = "albedo") -> PatchBatch:
@@ -150,5 +173,6 @@ def to_patch_batch(patches: Patches, reference: np.ndarray, channel: str = "albe
         coverage=torch.from_numpy(patches.coverage[:, None].copy()),
         normals=nchw(patches.normals),
         positions=nchw(patches.positions),
+        features=None if patches.features is None else nchw(patches.features),
         reference=torch.from_numpy(np.ascontiguousarray(ref.transpose(2, 0, 1))),
     )

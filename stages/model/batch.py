@@ -31,6 +31,9 @@ class PatchBatch:
     reference : (3, h, w) linear [0, 1] downsampled full reference albedo view (e.g. 64 x 64)
     prior     : (B, 3, H, W) linear [0, 1] geometry prior of the patches' holes, or None
     prior_weight : (B, 1, H, W) [0, 1] where the prior holds (0: none), given with `prior`
+    features  : (B, F, H, W) surface features of the pixels' points in [-1, 1]
+                (`stages.views.features.conditioning_features`, F = 5), 0 off the mesh, or
+                None (needed only by a model with `surface_features`)
     """
 
     albedo: torch.Tensor
@@ -41,6 +44,7 @@ class PatchBatch:
     reference: torch.Tensor
     prior: torch.Tensor | None = None
     prior_weight: torch.Tensor | None = None
+    features: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if (self.prior is None) != (self.prior_weight is None):
@@ -49,6 +53,7 @@ class PatchBatch:
             name: torch.as_tensor(getattr(self, name), dtype=torch.float32)
             for name in ("albedo", "known", "coverage", "normals", "positions", "reference")
             + (("prior", "prior_weight") if self.prior is not None else ())
+            + (("features",) if self.features is not None else ())
         }
         albedo = fields["albedo"]
         if albedo.ndim != 4 or albedo.shape[1] != 3 or 0 in albedo.shape:
@@ -65,6 +70,13 @@ class PatchBatch:
                     f"{name} must be (B, {c}, H, W) = ({b}, {c}, {h}, {w}) like albedo, "
                     f"got {tuple(fields[name].shape)}"
                 )
+        if "features" in fields and (fields["features"].ndim != 4 or
+                                     fields["features"].shape[0] != b or
+                                     fields["features"].shape[2:] != (h, w)):
+            raise ValueError(
+                f"features must be (B, F, H, W) = ({b}, F, {h}, {w}) like albedo, "
+                f"got {tuple(fields['features'].shape)}"
+            )
         ref = fields["reference"]
         if ref.ndim != 3 or ref.shape[0] != 3:
             raise ValueError(
@@ -98,6 +110,7 @@ class Conditions:
     normals       : (B, 3, H, W) camera-frame unit normals, 0 off the mesh
     positions     : (B, 3, H, W) relative positions in world units (the model rescales them)
     reference     : (3, h, w) float in [-1, 1], the reference view in model space
+    features      : (B, F, H, W) surface features in [-1, 1], or None (`PatchBatch.features`)
     """
 
     masked_albedo: torch.Tensor
@@ -105,6 +118,7 @@ class Conditions:
     normals: torch.Tensor
     positions: torch.Tensor
     reference: torch.Tensor
+    features: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -176,4 +190,5 @@ def make_conditions(batch: PatchBatch, keep: torch.Tensor) -> Conditions:
         normals=batch.normals,
         positions=batch.positions,
         reference=to_model_space(batch.reference),
+        features=batch.features,
     )

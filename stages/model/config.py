@@ -4,8 +4,9 @@ The in-channel layout of the denoiser input is fixed by two fields: with `geomet
 sees, concatenated along channels and in this order,
 
     noisy albedo (3) | masked albedo (3) | keep mask (1) | normals (3) | positions (3)
+    [| surface features (5), with `surface_features`]
 
-and without `geometry` (the paper's no-geometry ablation) the last two groups are omitted.
+and without `geometry` (the paper's no-geometry ablation) the geometry groups are omitted.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 BACKBONES = ("unet", "sd")
+# Channels of `PatchBatch.features`: `stages.views.features.FEATURE_NAMES`, one per name.
+FEATURE_CHANNELS = 5
 ATTENTION_MODES = ("batch", "per_patch")
 
 
@@ -38,6 +41,10 @@ class ModelConfig:
     attention: Literal["batch", "per_patch"] = "batch"  # all patches attend jointly, or each alone
     attention_group: int = 0  # patches per attention subgroup (bounds memory); 0: the whole batch
     geometry: bool = True  # feed camera-frame normals and relative positions (ablation: False)
+    # also feed the surface features of each pixel's point (convexity fine and coarse,
+    # occlusion, up-facing, height: what lies beyond the patch and the world frame), to the
+    # UNet and to the cell retrieval's geometry encoder; unet only, needs geometry
+    surface_features: bool = False
     # source patches of nearest geometry whose mean known albedo fills the holes of the masked
     # albedo (stages.baselines.geometry_nn.geometry_prior); 0: the patch's mean kept colour
     geometry_prior: int = 0
@@ -73,6 +80,11 @@ class ModelConfig:
             raise ValueError(
                 f"geometry_prior must be >= 0 and needs geometry, got {self.geometry_prior} with "
                 f"geometry={self.geometry}: set geometry_prior 0 for the no-geometry model"
+            )
+        if self.surface_features and (self.backbone != "unet" or not self.geometry):
+            raise ValueError(
+                f"surface_features needs the unet backbone with geometry, got backbone "
+                f"{self.backbone!r}, geometry={self.geometry}: set surface_features false"
             )
         if self.retrieval_heads is None:
             object.__setattr__(self, "retrieval_heads", 4 if self.backbone == "unet" else 0)
@@ -137,7 +149,10 @@ class ModelConfig:
     def condition_channels(self) -> tuple[tuple[str, int], ...]:
         """(name, channels) of the conditions concatenated after the noisy albedo, in order."""
         layout = (("masked_albedo", 3), ("keep", 1))
-        return (*layout, ("normals", 3), ("positions", 3)) if self.geometry else layout
+        if not self.geometry:
+            return layout
+        layout = (*layout, ("normals", 3), ("positions", 3))
+        return (*layout, ("features", FEATURE_CHANNELS)) if self.surface_features else layout
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""

@@ -96,7 +96,9 @@ def fine_tune_config(
     """The config to fine-tune the model in `folder` at `patch_size`: its architecture, with
     attention at the same levels (sides scaled with the patch size) and the runtime settings
     (`attention`, `attention_group`) given. `requested` are the caller's architecture settings
-    (None: not set); one that differs from the base's is an error naming it."""
+    (None: not set); one that differs from the base's is an error naming it, except
+    `surface_features` turned on over a base without them: `load_weights` then adds their input
+    weights at zero, so the fine-tune starts as the base and learns to use them."""
     from stages.model.config import ModelConfig
 
     folder = Path(folder)
@@ -111,6 +113,8 @@ def fine_tune_config(
         )
     config = dataclasses.replace(base, patch_size=patch_size,
                                  attention_resolutions=tuple(int(r) for r in scaled), **runtime)
+    if requested.get("surface_features") and not base.surface_features:
+        config = dataclasses.replace(config, surface_features=True)
     for name, want in requested.items():
         if want is None:
             continue
@@ -141,6 +145,9 @@ def load_weights(model: nn.Module, folder: str | os.PathLike, objective: Objecti
             f"objective: {theirs}, or set init: scratch"
         )
     weights = load_file(str(folder / "model.safetensors"))
+    if model.config.surface_features and not _read_config(folder)["model"].get(
+            "surface_features", False):
+        weights = _add_feature_inputs(weights, model.config)
     _check_fit(model, weights, folder / "model.safetensors")
     model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
 
@@ -162,6 +169,28 @@ def load_denoiser(folder: str | os.PathLike, device: str = "cpu") -> Denoiser:
     _check_fit(model, weights, weights_path)
     model.load_state_dict(weights, strict=False)  # only frozen parameters are absent
     return model.to(device).eval()
+
+
+def _add_feature_inputs(weights: dict, config: ModelConfig) -> dict:
+    """The weights of a model without surface features, widened for `config` (which has them):
+    zero input weights for the feature channels of `conv_in` (after the other conditions,
+    before the retrieved colours) and of the cell retrieval's geometry encoder (after normals
+    and positions), so the widened model computes exactly what the base did."""
+    import torch
+
+    from stages.model.config import FEATURE_CHANNELS
+
+    def widen(name: str, at: int) -> None:
+        w = weights[name]
+        zeros = w.new_zeros((w.shape[0], FEATURE_CHANNELS, *w.shape[2:]))
+        weights[name] = torch.cat([w[:, :at], zeros, w[:, at:]], dim=1)
+
+    weights = dict(weights)
+    others = sum(c for name, c in config.condition_channels if name != "features")
+    widen("conv_in.weight", 3 + others)
+    if "retrieval.encoder.0.weight" in weights:
+        widen("retrieval.encoder.0.weight", 6)
+    return weights
 
 
 def _check_fit(model: nn.Module, weights: dict, path: Path) -> None:

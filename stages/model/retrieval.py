@@ -5,15 +5,15 @@ values are the colours the batch already knows. Two layers, at two scales:
 The paper's batch multi-attention lets a patch copy texture from any geometrically similar patch
 of the batch, but a small model trained for minutes on a CPU does not discover that by itself:
 its fills take the training set's average hue. This layer builds the copy in. A small conv
-encoder turns each pixel's geometry (camera-frame normals, relative positions) into an
-embedding; on a grid of `size` x `size` cells per patch, every cell (query) attends to the cells
-of all patches of its attention group whose pixels are all kept (keys), with query and key
-projections of the geometry embedding, and reads out their mean kept colour (values, model
-space). Each of the `heads` heads gives one colour estimate per cell, a convex combination of
-colours present in the batch, so it follows the batch's palette whatever it is: colour comes
-from context, the learned part is only *which* geometry matches. The estimates, upsampled to
-pixels, plus a support channel (1 where the group had any key) enter the UNet beside the other
-conditions.
+encoder turns each pixel's geometry (camera-frame normals, relative positions, and the surface
+features with `config.surface_features`) into an embedding; on a grid of `size` x `size` cells
+per patch, every cell (query) attends to the cells of all patches of its attention group whose
+pixels are all kept (keys), with query and key projections of the geometry embedding, and reads
+out their mean kept colour (values, model space). Each of the `heads` heads gives one colour
+estimate per cell, a convex combination of colours present in the batch, so it follows the
+batch's palette whatever it is: colour comes from context, the learned part is only *which*
+geometry matches. The estimates, upsampled to pixels, plus a support channel (1 where the group
+had any key) enter the UNet beside the other conditions.
 
 Ablations follow the model's settings: without geometry the queries and keys are constant and
 every head returns the group's mean kept colour; with per-patch attention a patch retrieves from
@@ -38,7 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stages.model.config import ModelConfig
+from stages.model.config import FEATURE_CHANNELS, ModelConfig
 
 # A cell is a key when at least this share of its pixels is kept (all of them, up to rounding).
 _FULL = 0.999
@@ -53,9 +53,11 @@ class CellRetrieval(nn.Module):
         self.size = config.retrieval_size
         self.group_size = config.attention_group_size
         width = config.geometry_width
+        # normals and positions, then the surface features when the model has them
+        self.geometry_channels = 6 + (FEATURE_CHANNELS if config.surface_features else 0)
         self.encoder = (
             nn.Sequential(
-                nn.Conv2d(6, width, 3, padding=1),
+                nn.Conv2d(self.geometry_channels, width, 3, padding=1),
                 nn.SiLU(),
                 nn.Conv2d(width, width, 3, padding=1),
                 nn.SiLU(),
@@ -79,7 +81,8 @@ class CellRetrieval(nn.Module):
         s = min(self.size, h, w)
         # 1. Geometry embedding per cell (constant without geometry).
         if self.encoder is not None:
-            geometry = F.adaptive_avg_pool2d(channels[:, 4:10], min(2 * s, h))
+            geometry = F.adaptive_avg_pool2d(channels[:, 4:4 + self.geometry_channels],
+                                             min(2 * s, h))
             embedding = F.adaptive_avg_pool2d(self.encoder(geometry), s)
         else:
             embedding = channels.new_zeros((b, self.width, s, s))

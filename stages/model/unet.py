@@ -1,16 +1,16 @@
 """The default backbone of `G_M`: a small pixel-space UNet with batch multi-attention.
 
 Input per patch (channels, in order): noisy albedo z_t (3) | masked albedo (3) | keep (1) |
-normals (3) | positions x `position_scale` (3); the geometry groups are left out when
-`config.geometry` is False. A sinusoidal timestep embedding plus a global embedding of the
-reference view (a small learned conv encoder standing in for the unCLIP image embedding) is added
-inside every residual block. The geometry retrieval layers (`retrieval.CellRetrieval` with
-`config.retrieval_heads`, `retrieval.PatchRetrieval` with `config.patch_retrieval`: colours of
-the batch's kept pixels read out by geometry, per cell and per whole patch) add their estimates
-to the input. Output: the objective's target (3 channels: v or x0). Attention
-(`attention.BatchMultiAttention`) sits at the levels listed in `config.attention_levels`, and in
-the middle block when the coarsest level is one of them. Diffusion runs directly on pixels:
-`encode` and `decode` are the identity.
+normals (3) | positions x `position_scale` (3) [| surface features (5) with
+`config.surface_features`]; the geometry groups are left out when `config.geometry` is False. A
+sinusoidal timestep embedding plus a global embedding of the reference view (a small learned
+conv encoder standing in for the unCLIP image embedding) is added inside every residual block.
+The geometry retrieval layers (`retrieval.CellRetrieval` with `config.retrieval_heads`,
+`retrieval.PatchRetrieval` with `config.patch_retrieval`: colours of the batch's kept pixels
+read out by geometry, per cell and per whole patch) add their estimates to the input. Output:
+the objective's target (3 channels: v or x0). Attention (`attention.BatchMultiAttention`) sits
+at the levels listed in `config.attention_levels`, and in the middle block when the coarsest
+level is one of them. Diffusion runs directly on pixels: `encode` and `decode` are the identity.
 """
 
 from __future__ import annotations
@@ -171,6 +171,14 @@ class PatchUNet(nn.Module):
         groups = [conditions.masked_albedo, conditions.keep]
         if self.config.geometry:
             groups += [conditions.normals, conditions.positions * self.config.position_scale]
+        if self.config.surface_features:
+            if conditions.features is None:
+                raise ValueError(
+                    "this model is conditioned on surface features and the batch has none: "
+                    "render its patches with render_patches(..., features=...) or re-run "
+                    "build_patches / make_brush"
+                )
+            groups.append(conditions.features)
         size = self.config.reference_size
         reference = F.interpolate(
             conditions.reference[None], size=(size, size), mode="bilinear", antialias=True

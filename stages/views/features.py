@@ -17,6 +17,7 @@ from stages.geometry.mesh import Mesh
 
 # Column order of `SurfaceFeatures.as_matrix()`, the `features` argument of `albedo_at`.
 FEATURE_NAMES = ("convexity_fine", "convexity_coarse", "occlusion", "up_facing", "height")
+CONDITIONING_SEED = 0  # the occlusion rays of `conditioning_features`
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,21 @@ def surface_features(
         up_facing=((normals[:, 1] + 1.0) / 2.0)[weld].astype(np.float32),
         height=height[weld].astype(np.float32),
     )
+
+
+def conditioning_features(mesh: Mesh) -> np.ndarray:
+    """(V, 5) float32 surface features of `mesh` as the model is conditioned on them
+    (`PatchBatch.features`): `FEATURE_NAMES` order, each in [-1, 1] (convexity as it is, the
+    others 2 x - 1). The occlusion rays come from a fixed generator, so training patches,
+    brushes and completion targets of one mesh see the same values."""
+    return centre(surface_features(mesh, np.random.default_rng(CONDITIONING_SEED)).as_matrix())
+
+
+def centre(features: np.ndarray) -> np.ndarray:
+    """(N, 5) float features in `FEATURE_NAMES` order mapped to [-1, 1]: convexity as it is,
+    the others (in [0, 1]) 2 x - 1; the same dtype."""
+    f = np.asarray(features)
+    return np.column_stack([f[:, :2], 2 * f[:, 2:] - 1])
 
 
 def _neighbour_averaging(edges: np.ndarray, n: int) -> scipy.sparse.csr_matrix:

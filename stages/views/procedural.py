@@ -22,7 +22,7 @@ import numpy as np
 from stages.delighting.sh import sh_basis
 from stages.io.images import srgb_to_linear
 from stages.views.colour import luminance
-from stages.views.features import FEATURE_NAMES
+from stages.views.features import FEATURE_NAMES, centre
 from stages.views.noise import NoiseField, cellular_noise, fbm, gradient_noise, noise_field
 from stages.views.prompts import appearance_seed, prompt_hints
 
@@ -261,7 +261,7 @@ def albedo_at(
     convexity, occlusion = f[:, 0], f[:, 2]
 
     # 1. Palette coordinate from geometry and noise, through a sigmoid.
-    centred = np.column_stack([f[:, :2], 2.0 * f[:, 2:] - 1.0])
+    centred = centre(f)
     mottling = fbm(a.noise, p * a.noise_scale, octaves=a.octaves) / _FBM_STD
     logit = centred @ a.geometry_weights + a.noise_weight * mottling + a.bias
     colour = _ramp(a.palette.astype(np.float64), 1.0 / (1.0 + np.exp(-a.contrast * logit)))

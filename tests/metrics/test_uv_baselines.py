@@ -27,6 +27,7 @@ from stages.geometry.sampling import sample_local_cameras
 from stages.geometry.shapes import bumpy_sphere
 from stages.geometry.texture import render_material, texels_read
 from stages.geometry.uvraster import UVRaster, interpolate
+from stages.views.features import surface_features
 
 UV_SPACE = ("telea", "fsr", "nearest")
 
@@ -324,7 +325,8 @@ def test_surface_knn_is_deterministic_and_k_counts_known_texels(bumps):
 
 
 def test_held_out_prior_predicts_each_block_without_its_own_colours(bumps, psnr):
-    features = texel_features(bumps.surface, np.random.default_rng(0))
+    features = texel_features(bumps.surface,
+                              surface_features(bumps.surface.mesh, np.random.default_rng(0)))
 
     def prior(partial, block=0.25):
         return held_out_prior(partial, bumps.known, bumps.surface, features,
@@ -365,7 +367,8 @@ def test_a_held_out_prior_made_only_where_patches_read_renders_the_same(bumps):
     """build_patches predicts the prior only at the texels its patches' lookups read: their
     renders equal those of the prior made everywhere, to the bit."""
     mesh = bumps.surface.mesh
-    features = texel_features(bumps.surface, np.random.default_rng(0))
+    features = texel_features(bumps.surface,
+                              surface_features(bumps.surface.mesh, np.random.default_rng(0)))
     weights = np.ones(len(mesh.faces)) / len(mesh.faces)
     cameras = sample_local_cameras(mesh, weights, 6, np.random.default_rng(2), (0.15, 0.35),
                                    (0.4, 0.8), 16).cameras
