@@ -31,6 +31,10 @@ def _check_library(brush: Brush, count: int = 12, size: int = 16) -> None:
     np.testing.assert_allclose(np.linalg.norm(brush.normals[covered], axis=1), 1.0, atol=1e-4)
     assert np.all(brush.coverage.mean(axis=(1, 2)) >= SAMPLING.min_coverage)
     assert brush.albedo.min() >= 0.0 and brush.albedo.max() <= 1.0
+    # the surface features of the source mesh, 0 off it
+    assert brush.features.shape == (count, size, size, 5)
+    assert np.abs(brush.features).max() <= 1.0 + 1e-5  # interpolated: float rounding only
+    assert (brush.features[~covered] == 0).all()
 
 
 def test_a_view_brush_samples_mostly_known_patches(ball):
@@ -132,7 +136,8 @@ def test_the_brush_artifact_round_trips_byte_for_byte(ball, tmp_path):
     brush = brush_from_material(maps, rng, PatchSampling(count=4, resolution=16))
     save_brush(tmp_path / "a", brush)
     back = load_brush(tmp_path / "a")
-    for name in ("albedo", "known", "coverage", "normals", "positions", "reference", "material"):
+    for name in ("albedo", "known", "coverage", "normals", "positions", "reference", "material",
+                 "features"):
         assert np.array_equal(getattr(back, name), getattr(brush, name)), name
     assert back.source == "material" and back.info == brush.info
     save_brush(tmp_path / "b", back)
@@ -140,6 +145,11 @@ def test_the_brush_artifact_round_trips_byte_for_byte(ball, tmp_path):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
     with pytest.raises(FileNotFoundError, match="holds no brush"):
         load_brush(tmp_path)
+    # a brush written before features were stored still loads, without them
+    arrays = dict(np.load(tmp_path / "a" / "patches.npz"))
+    del arrays["features"]
+    np.savez(tmp_path / "a" / "patches.npz", **arrays)
+    assert load_brush(tmp_path / "a").features is None
 
 
 def test_material_folders_are_read_by_file_name(tmp_path):

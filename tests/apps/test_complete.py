@@ -30,6 +30,7 @@ from stages.apps.coverage import CameraSettings
 from stages.apps.inpaint import inpaint_batch, reference_pool
 from stages.metrics.image import psnr
 from stages.model.objective import make_objective
+from stages.views.features import conditioning_features
 from tests.apps.conftest import PATCH
 from tests.apps.oracle import OracleDenoiser
 
@@ -239,3 +240,35 @@ def test_the_targets_holes_show_the_pools_prior_texture_or_else_the_geometry_pri
     kept = c.keep[:n, 0] > 0
     assert torch.allclose(c.masked_albedo[:n].permute(0, 2, 3, 1)[kept],
                           2 * torch.from_numpy(out.targets.albedo)[kept] - 1, atol=1e-6)
+
+
+def test_a_features_model_sees_the_features_of_targets_and_references(ball):
+    s = ball
+    plan = plan_completion(s.mesh, s.caster, s.texels, s.view.alpha, np.random.default_rng(0),
+                           SETTINGS)
+    batch = plan.batches[0]
+    cameras = [plan.cameras.cameras[c] for c in batch]
+    model = _Recorder(OBJECTIVE)
+    model.config = dataclasses.replace(model.config, surface_features=True)
+    model.register(s.mesh, s.caster, cameras, s.texture)
+    brush = brush_from_view(s.mesh, s.caster, s.view.texture, s.view.alpha, s.view.face_weights,
+                            s.view.image, np.random.default_rng(1),
+                            PatchSampling(count=16, resolution=PATCH))
+    features = conditioning_features(s.mesh)
+
+    def run(brush=brush, features=features):
+        return inpaint_batch(model, OBJECTIVE, s.mesh, s.caster, cameras,
+                             [plan.cameras.projections[c] for c in batch], s.view.texture,
+                             (s.view.alpha > 0).astype(np.float32), reference_pool(brush), 8,
+                             SETTINGS.diffusion, torch.Generator().manual_seed(0),
+                             features=features)
+
+    out = run()
+    c, n = model.seen[0], len(cameras)
+    assert torch.equal(c.features[:n].permute(0, 2, 3, 1), torch.from_numpy(out.targets.features))
+    assert torch.equal(c.features[n:].permute(0, 2, 3, 1),
+                       torch.from_numpy(brush.features[out.references]))
+    with pytest.raises(ValueError, match="surface features and the mesh's are not given"):
+        run(features=None)
+    with pytest.raises(ValueError, match="surface features and the brush's are not given"):
+        run(brush=dataclasses.replace(brush, features=None))

@@ -10,9 +10,13 @@ import pytest
 import torch
 
 from stages.dataset.shards import PatchShards, pick_patches, torch_nchw
+from stages.geometry.cameras import Camera
+from stages.geometry.patches import render_patches
+from stages.geometry.raycast import RayCaster
 from stages.io.artifacts import read_cameras, read_split
 from stages.io.images import read_image
 from stages.io.mesh_artifact import load_prepared
+from stages.views.features import conditioning_features
 
 from .conftest import run_smoke, smoke_params
 
@@ -125,6 +129,26 @@ def test_each_patch_carries_a_held_out_surface_prior(smoke_data):
     assert set(drawn) == {"surface", "geometry"}, drawn
     with pytest.raises(ValueError, match="unknown prior kind 'nearest'"):
         shards.batch("train", 7, 3, 8, prior=8, prior_kind="nearest")
+
+
+def test_each_patch_carries_the_surface_features_of_its_points(smoke_data):
+    shards = PatchShards(smoke_data.path("build_patches", "patch_shards"))
+    shard = shards.views("train")[0]["shard"]
+    view = shards.load_view(shard)
+    features = view.features.astype(np.float32)
+    assert features.shape == (*view.coverage.shape, 5)
+    assert features.min() >= -1.0 and features.max() <= 1.0
+    assert (features[view.coverage == 0] == 0).all()
+    # what a render of the mesh's conditioning features by the patch's own camera gives
+    mesh = load_prepared(smoke_data.path("prepare_mesh", "mesh")).mesh
+    cameras = [Camera.from_dict(m["camera"]) for m in view.metas[:4]]
+    again = render_patches(mesh, RayCaster(mesh), cameras, features=conditioning_features(mesh))
+    assert np.abs(again.features - features[:4]).max() < 2e-3  # float16 storage
+    # the height channel varies over the mesh, so the features are not a constant
+    assert np.ptp(features[..., 4][view.coverage > 0]) > 0.5
+    picks = pick_patches(view, np.random.default_rng(0), 8, "random")
+    batch = shards.view_batch(shard, np.random.default_rng(0), 8, "random", 0, "surface")
+    assert torch.equal(batch.features, torch_nchw(view.features[picks]))
 
 
 def test_a_batch_comes_from_one_view_and_depends_on_seed_and_step_only(smoke_data):
