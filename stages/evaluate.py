@@ -173,7 +173,7 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     import numpy as np
 
     from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif, save_mp4
-    from stages.geometry.lit import lit_renders, turntable
+    from stages.geometry.lit import LitRenderer, orbit_cameras
     from stages.io.images import read_image
     from stages.metrics.ranking import BETTER, best_methods, verdict
 
@@ -210,14 +210,19 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
     r.image(contact_sheet(tiles, labels, tile=256), "opposite-side renders of the albedo (what "
             "ssim_opposite and psnr_opposite compare; ray cast, unlit)")
     shown = {**textures, **({"ground truth": truth} if truth is not None else {})}
-    lit = [lit_renders(mesh, [opposite], tex)[0] for tex in shown.values()]
+    # One GL context for every lit picture: gloss's turntable, then each texture in turn.
+    with LitRenderer(mesh, textures["gloss"]) as renderer:
+        spin = [renderer.render(c)[0] for c in orbit_cameras(frames)]
+        lit = []
+        for tex in shown.values():
+            renderer.set_texture(tex)
+            lit.append(renderer.render(opposite)[0])
     r.image(contact_sheet(lit, list(shown), tile=256), "the same side lit (pyrender)")
     r.heading("Texture maps")
     tiles = [partial, *textures.values()] + ([truth] if truth is not None else [])
     labels = ["partial", *textures] + (["ground truth"] if truth is not None else [])
     r.image(contact_sheet(tiles, labels, tile=256), "textures in UV space")
     r.heading("Turntable of the completed texture")
-    spin = turntable(mesh, textures["gloss"], frames=frames)
     save_gif(folder / "turntable.gif", spin)
     save_mp4(folder / "turntable.mp4", spin)
     r.image(folder / "turntable.mp4", "turntable (gloss), lit by pyrender; also turntable.gif")

@@ -69,8 +69,8 @@ def camera_pose(camera: Camera) -> np.ndarray:
 
 
 class LitRenderer:
-    """Offscreen lit renders of one textured mesh, reusing one GL context and scene (cameras
-    may differ in image size).
+    """Offscreen lit renders of one mesh, reusing one GL context and scene (cameras may differ
+    in image size; `set_texture` swaps the textures drawn without a new context).
 
     mesh     : the mesh (its UVs carry the textures; its normal map is not drawn)
     albedo   : (T, T, 3) float linear base colour in [0, 1]
@@ -80,34 +80,45 @@ class LitRenderer:
 
     def __init__(self, mesh: Mesh, albedo: np.ndarray, material: np.ndarray | None = None,
                  roughness: float = 0.6):
-        from stages.figures import to_display
-
         pyrender = start_pyrender()
+        self._pyrender = pyrender
+        self._mesh = mesh
+        self._roughness = roughness
+        self._scene = pyrender.Scene(ambient_light=np.full(3, _AMBIENT),
+                                     bg_color=np.array([*(3 * [_BACKGROUND]), 0.0]))
+        self._textured = None
+        self.set_texture(albedo, material)
+        for axis in np.vstack([np.eye(3), -np.eye(3)]):
+            self._scene.add(pyrender.DirectionalLight(intensity=_DOME), pose=_towards(axis))
+        self._rig = [self._scene.add(pyrender.DirectionalLight(intensity=i)) for _, i in _RIG]
+        self._camera = None
+        self._renderer = None  # one GL context per scene (pyrender binds meshes to it)
+
+    def set_texture(self, albedo: np.ndarray, material: np.ndarray | None = None) -> None:
+        """Draw the mesh with these textures from now on (same arguments as the constructor's);
+        the next render uploads them to the same GL context and frees the previous ones."""
         import trimesh
         from PIL import Image
+
+        from stages.figures import to_display
 
         albedo = np.asarray(albedo, dtype=np.float32)
         if albedo.ndim != 3 or albedo.shape[2] != 3 or not np.isfinite(albedo).all():
             raise ValueError(f"albedo must be a finite (T, T, 3) image, got {albedo.shape}")
         base = Image.fromarray(to_display(np.clip(albedo, 0.0, 1.0), "color"))
         maps: dict[str, Any] = {"baseColorTexture": base, "metallicFactor": 0.0,
-                                "roughnessFactor": roughness}
+                                "roughnessFactor": self._roughness}
         if material is not None:
             gltf = gltf_metallic_roughness(np.clip(np.asarray(material, np.float32), 0.0, 1.0))
             maps.update(metallicRoughnessTexture=Image.fromarray(
                 np.round(gltf * 255).astype(np.uint8)), metallicFactor=1.0, roughnessFactor=1.0)
+        mesh = self._mesh
         visual = trimesh.visual.TextureVisuals(
             uv=mesh.uv, material=trimesh.visual.material.PBRMaterial(**maps))
         tri = trimesh.Trimesh(mesh.vertices, mesh.faces, visual=visual, process=False)
-        self._pyrender = pyrender
-        self._scene = pyrender.Scene(ambient_light=np.full(3, _AMBIENT),
-                                     bg_color=np.array([*(3 * [_BACKGROUND]), 0.0]))
-        self._scene.add(pyrender.Mesh.from_trimesh(tri, smooth=True))
-        for axis in np.vstack([np.eye(3), -np.eye(3)]):
-            self._scene.add(pyrender.DirectionalLight(intensity=_DOME), pose=_towards(axis))
-        self._rig = [self._scene.add(pyrender.DirectionalLight(intensity=i)) for _, i in _RIG]
-        self._camera = None
-        self._renderer = None  # one GL context per scene (pyrender binds meshes to it)
+        if self._textured is not None:
+            self._scene.remove_node(self._textured)
+        self._textured = self._scene.add(self._pyrender.Mesh.from_trimesh(tri, smooth=True))
 
     def render(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 3) uint8 display colour (over a dark background) and (H, W) float32 depth

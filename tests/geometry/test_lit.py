@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from stages.geometry.lit import LitRenderer, orbit_cameras, turntable
+from stages.geometry.lit import LitRenderer, orbit_cameras, start_pyrender, turntable
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from tests.geometry.render_meshes import load_shared, uv_sphere
 
@@ -86,3 +86,30 @@ def test_a_failing_egl_start_is_one_clear_line():
     assert "\n" not in line and line.startswith("pyrender cannot start an offscreen OpenGL")
     assert line.endswith("install Mesa's EGL with `apt-get install libegl1 libegl-mesa0 "
                          "libgl1 libgl1-mesa-dri libgles2` (or the GPU driver's EGL)")
+
+
+def test_a_swapped_texture_renders_exactly_as_a_fresh_renderer(monkeypatch):
+    # pyrender draws at most 4 directional lights and, with more, the 4 nearest the mesh: 4 of
+    # the 6 dome lights, ties broken in an order that differs between scenes, so two fresh
+    # renderers differ too (by up to 80 levels on the smoke's urchin). With every light drawn
+    # the renders are deterministic and a swap must match a fresh renderer bit for bit.
+    monkeypatch.setattr(start_pyrender().renderer, "MAX_N_LIGHTS", 9)
+    sphere = uv_sphere()
+    rng = np.random.default_rng(0)
+    shiny = np.zeros((32, 32, 3), np.float32)
+    shiny[..., 0], shiny[..., 1] = 1.0, 0.2  # metallic 1, roughness 0.2
+    textures = [(rng.random((32, 32, 3), dtype=np.float32), None),
+                (rng.random((64, 64, 3), dtype=np.float32), shiny),
+                (np.full((16, 16, 3), 0.3, np.float32), None)]
+    camera = orbit_cameras(1, size=64)[0]
+    fresh = []
+    for albedo, material in textures:
+        with LitRenderer(sphere, albedo, material) as r:
+            fresh.append(r.render(camera)[0])
+    with LitRenderer(sphere, *textures[-1]) as r:
+        swapped = []
+        for albedo, material in textures:
+            r.set_texture(albedo, material)
+            swapped.append(r.render(camera)[0])
+    assert all(np.array_equal(a, b) for a, b in zip(fresh, swapped, strict=True))
+    assert not np.array_equal(swapped[0], swapped[2])  # the swap changed what was drawn
