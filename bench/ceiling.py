@@ -83,11 +83,12 @@ def mesh_rows(folder: Path, seed: int) -> dict[str, dict[str, float]]:
     cams = protocol.evaluation_cameras(mesh, raster, alpha, camera, np.random.default_rng(seed),
                                        100, 256)
     ref = protocol.reference_renders(mesh, caster, cams, texture, alpha, truth)
+    textures = {name: textures[name].astype(np.float32) for name in ROWS}
+    renders = protocol.method_renders(mesh, caster, cams, textures)
     rows = {}
-    for name in ROWS:
-        metrics, _ = protocol.evaluate_method(mesh, caster, cams, ref,
-                                              textures[name].astype(np.float32), mapped, alpha,
-                                              truth, np.random.default_rng(seed))
+    for name, tex in textures.items():
+        metrics = protocol.evaluate_method(ref, renders[name], tex, mapped, alpha, truth,
+                                           np.random.default_rng(seed))
         rows[name] = {k: round(float(metrics[k]), 4) for k in KEYS}
     return rows
 

@@ -106,11 +106,12 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     cams = protocol.evaluation_cameras(mesh, raster, alpha, camera, ctx.rng, p.patches,
                                        p.patch_resolution)
     ref = protocol.reference_renders(mesh, caster, cams, texture, alpha, truth)
-    metrics, renders = {}, {}
+    renders = protocol.method_renders(mesh, caster, cams, textures)
+    metrics = {}
     progress = ctx.progress(len(textures), "methods")
     for name, tex in textures.items():
-        metrics[name], renders[name] = protocol.evaluate_method(
-            mesh, caster, cams, ref, tex, mapped, alpha, truth, np.random.default_rng(ctx.seed))
+        metrics[name] = protocol.evaluate_method(ref, renders[name], tex, mapped, alpha, truth,
+                                                 np.random.default_rng(ctx.seed))
         metrics[name].update(_networks(p, renders[name], ref))
         progress.advance()
     result = {"view": view, "ground_truth": truth_source, "texture_size": size,

@@ -17,6 +17,7 @@ field of view in 0.4-0.8 rad, faces drawn by area among unseen (or known) faces.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import numpy as np
@@ -104,18 +105,43 @@ class MethodRenders(NamedTuple):
     opposite: np.ndarray  # (H, W, 3) from the opposite camera
 
 
-def evaluate_method(mesh: Mesh, caster: RayCaster, cams: EvalCameras, ref: Reference,
-                    completed: np.ndarray, mapped: np.ndarray, alpha: np.ndarray,
-                    truth: np.ndarray | None, rng: np.random.Generator
-                    ) -> tuple[dict[str, float], MethodRenders]:
-    """The metrics of one method's completed texture (NaN where a metric is not defined) and
-    its renders."""
+def method_renders(mesh: Mesh, caster: RayCaster, cams: EvalCameras,
+                   textures: Mapping[str, np.ndarray]) -> dict[str, MethodRenders]:
+    """Each method's albedo renders at the evaluation cameras, by name: every camera is ray cast
+    once and its G-buffer texture-mapped with each texture, giving the images `render_patches`
+    gives each texture alone.
+
+    textures : method name -> (T, T, 3) float completed texture, linear colour
+    """
+
+    def albedo(cameras: list[Camera]) -> dict[str, np.ndarray]:
+        images: dict[str, list[np.ndarray]] = {name: [] for name in textures}
+        for camera in cameras:
+            g = render_gbuffer(mesh, camera, caster)
+            for name, texture in textures.items():
+                images[name].append(render_material(g, texture).albedo)
+        return {name: np.stack(stack) for name, stack in images.items()}
+
+    unseen = albedo(cams.unseen) if cams.unseen else None
+    known = albedo(cams.known) if cams.known else None
+    opposite = render_gbuffer(mesh, cams.opposite, caster)
+    return {name: MethodRenders(None if unseen is None else unseen[name],
+                                None if known is None else known[name],
+                                render_material(opposite, texture).albedo)
+            for name, texture in textures.items()}
+
+
+def evaluate_method(ref: Reference, renders: MethodRenders, completed: np.ndarray,
+                    mapped: np.ndarray, alpha: np.ndarray, truth: np.ndarray | None,
+                    rng: np.random.Generator) -> dict[str, float]:
+    """The metrics of one method's completed texture from its renders (`method_renders`), NaN
+    where a metric is not defined."""
     nan = float("nan")
     out: dict[str, float] = dict.fromkeys(
         ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite",
          "known_error"), nan)
     # 1. Patch distributions over unseen faces, against the reference and the truth.
-    gen = render_patches(mesh, caster, cams.unseen, completed).albedo if cams.unseen else None
+    gen = renders.unseen
     if gen is not None:
         out["swd"] = swd(gen, ref.known_patches, ref.unseen_mask, ref.known_mask,
                          rng=rng).distance
@@ -127,15 +153,14 @@ def evaluate_method(mesh: Mesh, caster: RayCaster, cams: EvalCameras, ref: Refer
     if truth is not None and unseen_texels.any():
         out["ssim_unseen"] = ssim(completed, truth, unseen_texels)
         out["psnr_unseen"] = psnr(completed, truth, unseen_texels)
-    opposite = render_material(render_gbuffer(mesh, cams.opposite, caster), completed).albedo
     if ref.opposite_truth is not None:
-        out["ssim_opposite"] = ssim(opposite, ref.opposite_truth, ref.opposite_mask)
-        out["psnr_opposite"] = psnr(opposite, ref.opposite_truth, ref.opposite_mask)
+        out["ssim_opposite"] = ssim(renders.opposite, ref.opposite_truth, ref.opposite_mask)
+        out["psnr_opposite"] = psnr(renders.opposite, ref.opposite_truth, ref.opposite_mask)
     # 3. What was given must survive: renders of the known region.
-    known = render_patches(mesh, caster, cams.known, completed).albedo if cams.known else None
+    known = renders.known
     if known is not None:
         side = known.shape[2]
         out["known_error"] = masked_mae(known.reshape(-1, side, 3),
                                         ref.known_patches.reshape(-1, side, 3),
                                         ref.known_mask.reshape(-1, side))
-    return out, MethodRenders(gen, known, opposite)
+    return out
