@@ -4,8 +4,10 @@ The engine is generic: it knows stages, meshes as ids with a source, and artifac
 imports the texturing stages (a DAG names the package they live in).
 """
 
+from typing import Any
+
 from .context import Context, MeshEntry, Progress
-from .stage import ExternalPath, Input, MeshSource, Params, Resources, SecretEnv, Stage, stage
+from .stage import ExternalPath, Input, MeshSource, Resources, SecretEnv, Stage, stage
 
 __all__ = [
     "Context",
@@ -20,3 +22,13 @@ __all__ = [
     "Stage",
     "stage",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """`pipeline.Params` imports pydantic when a stage module first asks for it: the driver
+    plans a DAG whose stages are in the declaration cache without it."""
+    if name == "Params":
+        from .params import Params
+
+        return Params
+    raise AttributeError(f"module 'pipeline' has no attribute {name!r}")

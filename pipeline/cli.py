@@ -97,7 +97,7 @@ def _fail(message: str, code: int = 2) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    dag = load_dag(args.dag)
+    dag = load_dag(args.dag, Store(args.store).declarations_path)
     store = _store(args, write=True)
     remote = _remote(args)
     if remote and not remote.holds_runs:
@@ -128,7 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    dag = load_dag(args.dag)
+    dag = load_dag(args.dag, Store(args.store).declarations_path)
     runner = Runner(dag, _store(args), targets=args.targets, meshes=args.mesh)
     statuses = runner.status()
     pending = [s for s in statuses if s.state != "cached"]
@@ -152,7 +152,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
-    dag = load_dag(args.dag)
+    dag = load_dag(args.dag, Store(args.store).declarations_path)
     if args.instance not in dag.instances:
         return _fail(f"no stage instance {args.instance!r} in {args.dag}; "
                      f"{suggest(args.instance, list(dag.instances))}"
@@ -290,7 +290,7 @@ def cmd_push(args: argparse.Namespace) -> int:
     remote = _remote(args, required=True)
     store = _store(args)
     for path in args.dags:
-        runner = Runner(load_dag(path), store)
+        runner = Runner(load_dag(path, store.declarations_path), store)
         statuses = runner.status()
         finished = [s.node.key for s in statuses if s.state == "cached"]
         report = remote.push(store, finished)
@@ -305,7 +305,7 @@ def cmd_pull(args: argparse.Namespace) -> int:
     remote = _remote(args, required=True)
     store = _store(args, write=True)
     for path in args.dags:
-        runner = Runner(load_dag(path), store, remote=remote)
+        runner = Runner(load_dag(path, store.declarations_path), store, remote=remote)
         missing = runner.pull()
         pulled = sum(node.from_remote for node in runner.plan.nodes)
         local = len(runner.plan.nodes) - len(missing) - pulled

@@ -38,14 +38,20 @@ import pkgutil
 import re
 import sys
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
-from pydantic import ValidationError
 
 from .context import MeshEntry
-from .stage import Input, MeshSource, Params, Stage, path_fields
+from .declarations import CachedStage, DeclarationCache, InvalidParams
+from .stage import Input, MeshSource, Stage, load_stage
+
+if TYPE_CHECKING:
+    from .params import Params
+
+__all__ = ["Dag", "DagError", "Instance", "Wire", "available_stages", "load_dag", "load_stage"]
 
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 TOP_KEYS = ("name", "seed", "stages_package", "keep_going", "meshes", "stages")
@@ -78,7 +84,7 @@ class Wire:
 @dataclass
 class Instance:
     name: str
-    stage: Stage
+    stage: Stage | CachedStage
     params: dict[str, Any]
     wiring: dict[str, Wire | MeshSource | None]
     meshes: list[str] | None = None
@@ -96,6 +102,8 @@ class Dag:
     mesh_params: dict[str, dict[str, dict[str, Any]]]
     project_root: Path
     _params_cache: dict[tuple[str, str], Params] = field(default_factory=dict, repr=False)
+    declarations: DeclarationCache = field(default_factory=lambda: DeclarationCache(None),
+                                           repr=False)
 
     def __post_init__(self) -> None:
         self._by_id = {m.id: m for m in self.meshes}
@@ -108,30 +116,45 @@ class Dag:
         inst = self.instances[name]
         return inst.meshes if inst.meshes is not None else self.mesh_ids
 
+    def _values(self, instance: str, mesh_id: str | None) -> dict[str, Any]:
+        override = self.mesh_params.get(mesh_id or "", {}).get(instance)
+        return {**self.instances[instance].params, **(override or {})}
+
     def params_for(self, instance: str, mesh_id: str | None) -> Params:
-        """Validated parameters of an instance for one mesh (per-mesh overrides applied)."""
+        """Validated parameters of an instance for one mesh (per-mesh overrides applied); a
+        stage read from the declaration cache is imported for them."""
         override = self.mesh_params.get(mesh_id or "", {}).get(instance)
         cache_key = (instance, mesh_id if override else "")
         if cache_key not in self._params_cache:
-            inst = self.instances[instance]
-            values = {**inst.params, **(override or {})}
-            self._params_cache[cache_key] = inst.stage.params(**values)
+            values = self._values(instance, mesh_id)
+            self._params_cache[cache_key] = self.instances[instance].stage.params(**values)
         return self._params_cache[cache_key]
+
+    def params_json(self, instance: str, mesh_id: str | None) -> dict[str, Any]:
+        """The same parameters as JSON (`model_dump(mode="json")`), from the declaration cache
+        when it holds them."""
+        return self.declarations.params_json(self.instances[instance].stage,
+                                             self._values(instance, mesh_id))
 
 
 class _Lines:
-    """Line numbers of keys in the YAML file, for error messages."""
+    """Line numbers of keys in the YAML file, for error messages (read at the first error)."""
 
     def __init__(self, text: str, file: str):
-        self.file, self.lines = file, {}
+        self.file, self.text = file, text
+
+    @cached_property
+    def lines(self) -> dict[tuple, int]:
+        self._lines: dict[tuple, int] = {}
         with contextlib.suppress(yaml.YAMLError):
-            self._walk(yaml.compose(text), ())
+            self._walk(yaml.compose(self.text), ())
+        return self._lines
 
     def _walk(self, node: Any, path: tuple) -> None:
-        self.lines.setdefault(path, node.start_mark.line + 1)
+        self._lines.setdefault(path, node.start_mark.line + 1)
         if isinstance(node, yaml.MappingNode):
             for k, v in node.value:
-                self.lines[(*path, k.value)] = k.start_mark.line + 1
+                self._lines[(*path, k.value)] = k.start_mark.line + 1
                 self._walk(v, (*path, k.value))
         elif isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
@@ -156,22 +179,6 @@ def _check_keys(lines: _Lines, path: tuple, mapping: dict, allowed: tuple, what:
                               f"allowed keys: {', '.join(allowed)}")
 
 
-def load_stage(package: str, name: str) -> Stage:
-    """Import `package.name` and return the Stage it declares under that name."""
-    module_name = f"{package}.{name}"
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name not in (module_name, package):
-            raise
-        raise LookupError(f"no stage module {module_name}") from exc
-    stages = [v for v in vars(module).values() if isinstance(v, Stage) and v.module == module_name]
-    match = [s for s in stages if s.name == name]
-    if not match:
-        raise LookupError(f"module {module_name} declares no stage named {name!r}")
-    return match[0]
-
-
 def available_stages(package: str) -> list[str]:
     """The modules of `package` that declare a stage of their own name (its sub-packages and
     helper modules are not stages)."""
@@ -191,9 +198,13 @@ def available_stages(package: str) -> list[str]:
     return sorted(names)
 
 
-def project_root(package: str) -> Path:
-    top = importlib.import_module(package.split(".")[0])
-    return Path(top.__file__).resolve().parent.parent
+def project_root(package: str) -> Path | None:
+    """The folder holding `package`'s top-level package, found without importing it (None:
+    not found; importing the stage then says why)."""
+    spec = importlib.util.find_spec(package.split(".")[0])
+    if spec is None or spec.origin is None:
+        return None
+    return Path(spec.origin).resolve().parent.parent
 
 
 def _make_importable(package: str, start: Path) -> None:
@@ -208,7 +219,10 @@ def _make_importable(package: str, start: Path) -> None:
             return
 
 
-def load_dag(path: Path | str) -> Dag:
+def load_dag(path: Path | str, cache: Path | None = None) -> Dag:
+    """Load and validate a DAG file. `cache`: the declaration cache file (`declarations.py`;
+    `Store.declarations_path`), so that unchanged stage modules are not imported; None: this
+    process only. Runs save it (`Runner.run`)."""
     path = Path(path).resolve()
     file = str(path)
     try:
@@ -243,9 +257,16 @@ def load_dag(path: Path | str) -> Dag:
     if not isinstance(package, str) or not re.match(r"^[A-Za-z_][\w.]*$", package):
         raise lines.error(("stages_package",), f"a Python package name, got {package!r}")
     _make_importable(package, path.parent)
+    root = project_root(package)
+    declarations = DeclarationCache(cache)
+    if root is None and importlib.util.find_spec(package.split(".")[0]) is not None:
+        raise lines.error(("stages_package",), f"{package.split('.')[0]} is a namespace "
+                          "package; give it an __init__.py (its folder's parent is the project "
+                          "root, where code fingerprints are taken)")
 
     meshes, mesh_params = _load_meshes(lines, raw["meshes"], path.parent)
-    instances = _load_instances(lines, raw["stages"], package, [m.id for m in meshes])
+    instances = _load_instances(lines, raw["stages"], package, [m.id for m in meshes],
+                                declarations, root)
     for mesh_id, per in mesh_params.items():
         for inst_name in per:
             if inst_name not in instances:
@@ -255,7 +276,7 @@ def load_dag(path: Path | str) -> Dag:
                                   f"{suggest(inst_name, list(instances))}")
     dag = Dag(name=name, path=path, seed=seed, stages_package=package, keep_going=keep_going,
               meshes=meshes, instances=instances, mesh_params=mesh_params,
-              project_root=project_root(package))
+              project_root=root, declarations=declarations)
     _validate_params(lines, dag)
     _validate_wiring(lines, dag)
     return dag
@@ -322,8 +343,8 @@ def _load_meshes(lines: _Lines, raw: Any, base: Path) -> tuple[list[MeshEntry], 
     return meshes, params
 
 
-def _load_instances(lines: _Lines, raw: Any, package: str, mesh_ids: list[str]
-                    ) -> dict[str, Instance]:
+def _load_instances(lines: _Lines, raw: Any, package: str, mesh_ids: list[str],
+                    declarations: DeclarationCache, root: Path | None) -> dict[str, Instance]:
     if not isinstance(raw, dict) or not raw:
         raise lines.error(("stages",), "stages must be a mapping of instance name to "
                           "{stage, params, inputs, meshes}")
@@ -338,7 +359,7 @@ def _load_instances(lines: _Lines, raw: Any, package: str, mesh_ids: list[str]
             raise lines.error(where, "instance names are letters, digits, '_' and '-'")
         stage_name = entry.get("stage", name)
         try:
-            stage = load_stage(package, stage_name)
+            stage = declarations.stage(package, stage_name, root)
         except LookupError as exc:
             options = available_stages(package)
             raise lines.error((*where, "stage") if "stage" in entry else where,
@@ -400,13 +421,13 @@ def _wire(spec: Input) -> Wire:
 
 def _validate_params(lines: _Lines, dag: Dag) -> None:
     def check(where: tuple, inst: Instance, values: dict) -> None:
-        fields = list(inst.stage.params.model_fields)
+        fields = list(inst.stage.param_names)
         for key in values:
             if key not in fields:
                 raise lines.error((*where, key), f"unknown parameter of stage "
                                   f"{inst.stage.name!r}; {suggest(key, fields)}"
                                   f"parameters: {', '.join(fields) or '(none)'}")
-        for key in path_fields(inst.stage.params):
+        for key in inst.stage.path_params:
             if values.get(key) is not None:
                 p = Path(str(values[key]))
                 p = p if p.is_absolute() else (dag.path.parent / p).resolve()
@@ -415,12 +436,10 @@ def _validate_params(lines: _Lines, dag: Dag) -> None:
                                       "(paths are relative to the DAG file)")
                 values[key] = p
         try:
-            inst.stage.params(**values)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = tuple(str(x) for x in err["loc"])
-            got = f" (got {err['input']!r})" if "input" in err and loc else ""
-            raise lines.error((*where, *loc), f"{err['msg']}{got}") from None
+            dag.declarations.params_json(inst.stage, values)
+        except InvalidParams as exc:
+            got = f" (got {exc.got})" if exc.got is not None else ""
+            raise lines.error((*where, *exc.loc), f"{exc.message}{got}") from None
 
     for name, inst in dag.instances.items():
         check(("stages", name, "params"), inst, inst.params)
@@ -434,7 +453,7 @@ def _validate_params(lines: _Lines, dag: Dag) -> None:
 
 def _validate_wiring(lines: _Lines, dag: Dag) -> None:
     graph: dict[str, set[str]] = {}
-    rewired: dict[tuple[str, str], tuple] = {}  # (consumer, producer): where the DAG wires it
+    wires: dict[tuple[str, str], list[tuple]] = {}  # (consumer, producer): the inputs wiring it
     for name, inst in dag.instances.items():
         graph[name] = set()
         for input_name, wire in inst.wiring.items():
@@ -469,15 +488,14 @@ def _validate_wiring(lines: _Lines, dag: Dag) -> None:
                                       f"{producer.meshes}, but {name!r} needs it for "
                                       f"{missing}; restrict {name!r} with meshes: too")
             graph[name].add(wire.instance)
-            if where in lines.lines:
-                rewired.setdefault((name, wire.instance), where)
+            wires.setdefault((name, wire.instance), []).append(where)
     try:
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as exc:
         nodes = exc.args[1]  # [a, b, ..., a]: each one feeds the next
         cycle = " -> ".join(nodes)
         edges = [(nodes[i + 1], nodes[i]) for i in range(len(nodes) - 1)]
-        wired = [rewired[e] for e in edges if e in rewired]
+        wired = [w for e in edges for w in wires.get(e, []) if w in lines.lines]  # in the file
         if wired:
             raise lines.error(wired[0], f"this input closes a cycle of stages: {cycle} "
                               "(each feeds the next); wire it to another instance's "

@@ -119,11 +119,14 @@ class StatCache:
 class CodeFingerprint:
     """The digest of a stage's code: its module and every project module it imports.
 
-    modules maps a path relative to the project root to the digest of that module's AST.
+    modules maps a path relative to the project root to the digest of that module's AST;
+    folders are the project folders (relative paths, "." for the root) whose listing decided
+    where an import comes from: a module file added there could change the fingerprint.
     """
 
     digest: str
     modules: dict[str, str]
+    folders: tuple[str, ...] = ()
 
 
 _ast_cache: dict[str, tuple[tuple[int, int], str, list[str]]] = {}
@@ -189,6 +192,7 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
     functions count too.
     """
     seen: dict[str, str] = {}
+    folders: set[Path] = set()
     todo = [module]
     visited: set[str] = set()
     while todo:
@@ -199,6 +203,7 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
         parts = name.split(".")
         # Importing a.b.c runs a/__init__.py and a/b/__init__.py too.
         todo.extend(".".join(parts[:i]) for i in range(1, len(parts)))
+        folders.update(_deciding_folders(root, root.joinpath(*parts)))
         found = _find_source(root, name)
         if found is None:
             continue
@@ -206,4 +211,17 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
         value, imports = _module_info(path, name, is_package)
         seen[path.relative_to(root).as_posix()] = value
         todo.extend(imports)
-    return CodeFingerprint(digest_json(sorted(seen.items())), dict(sorted(seen.items())))
+    return CodeFingerprint(digest_json(sorted(seen.items())), dict(sorted(seen.items())),
+                           tuple(sorted(f.relative_to(root).as_posix() for f in folders)))
+
+
+def _deciding_folders(root: Path, base: Path) -> list[Path]:
+    """The folders whose listing decides whether `base`.py or `base`/__init__.py exists: base's
+    parent (or, where it is missing, its nearest existing ancestor up to root) and base itself
+    when it is a folder."""
+    if base.is_dir():
+        return [base, base.parent]
+    folder = base.parent
+    while folder != root and not folder.is_dir():
+        folder = folder.parent
+    return [folder]

@@ -19,8 +19,8 @@ from typing import Any
 
 from .context import MeshEntry
 from .dag import Dag, Instance, Wire
-from .hashing import CodeFingerprint, canonical_json, code_fingerprint, digest_bytes, digest_json
-from .stage import MeshSource, path_fields
+from .hashing import CodeFingerprint, canonical_json, digest_bytes, digest_json
+from .stage import MeshSource
 from .store import SCHEMA, Store
 
 
@@ -158,13 +158,12 @@ class KeyMaker:
 
     def code(self, module: str) -> CodeFingerprint:
         if module not in self._code:
-            self._code[module] = code_fingerprint(module, self.dag.project_root)
+            self._code[module] = self.dag.declarations.code(module, self.dag.project_root)
         return self._code[module]
 
     def params_json(self, node: Node) -> dict:
-        params = self.dag.params_for(node.instance.name, node.mesh.id if node.mesh else None)
-        values = params.model_dump(mode="json")
-        for name in path_fields(type(params)):
+        values = self.dag.params_json(node.instance.name, node.mesh.id if node.mesh else None)
+        for name in node.instance.stage.path_params:
             if values.get(name) is not None:
                 values[name] = {"digest": self.store.stat_cache.digest(Path(values[name]))}
         return values

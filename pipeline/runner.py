@@ -203,6 +203,7 @@ class Runner:
                    if any(d.outputs is None for d in node.upstream()) or not self._restore(node)]
         self._save_state()
         self.store.stat_cache.save()
+        self.dag.declarations.save()
         return missing
 
     # --- run -----------------------------------------------------------------------------
@@ -344,6 +345,7 @@ class Runner:
         except KeyboardInterrupt:  # what finished is recorded: the next run restores it
             self._save_state()
             self.store.stat_cache.save()
+            self.dag.declarations.save()
             self.display.finish(summary)
             raise
         finally:
@@ -361,6 +363,7 @@ class Runner:
             summary.not_run += node.state == "not_run"
         self._save_state()
         self.store.stat_cache.save()
+        self.dag.declarations.save()
         summary.seconds = time.time() - start
         self.display.finish(summary)
         return summary

@@ -21,21 +21,17 @@ directory it is given. A DAG can rewire any input to another instance or another
 
 from __future__ import annotations
 
+import importlib
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict
+if TYPE_CHECKING:
+    from .params import Params
 
 Scope = Literal["per_mesh", "all_meshes"]
-
-
-class Params(BaseModel):
-    """Base class of stage parameters: unknown fields are rejected, values are frozen."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class _PathMarker:
@@ -61,13 +57,13 @@ def _field_has_marker(annotation: Any, marker: type) -> bool:
     return any(_field_has_marker(a, marker) for a in typing.get_args(annotation))
 
 
-def path_fields(params: type[BaseModel]) -> list[str]:
+def path_fields(params: type[Params]) -> list[str]:
     return [n for n, f in params.model_fields.items()
             if _field_has_marker(f.annotation, _PathMarker)
             or any(isinstance(m, _PathMarker) for m in f.metadata)]
 
 
-def secret_fields(params: type[BaseModel]) -> list[str]:
+def secret_fields(params: type[Params]) -> list[str]:
     return [n for n, f in params.model_fields.items()
             if _field_has_marker(f.annotation, _SecretMarker)
             or any(isinstance(m, _SecretMarker) for m in f.metadata)]
@@ -119,6 +115,15 @@ class Stage:
     def doc(self) -> str:
         return (self.fn.__doc__ or "").strip()
 
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(self.params.model_fields)
+
+    @property
+    def path_params(self) -> tuple[str, ...]:
+        """The parameters that name a file or folder (`ExternalPath`)."""
+        return tuple(path_fields(self.params))
+
     def output_is_dir(self, name: str) -> bool:
         return self.outputs[name].endswith("/")
 
@@ -127,20 +132,24 @@ def stage(
     *,
     outputs: dict[str, str],
     inputs: dict[str, str | Input | MeshSource] | None = None,
-    params: type[Params] = Params,
+    params: type[Params] | None = None,
     scope: Scope = "per_mesh",
     resources: Resources | None = None,
     version: str = "",
     name: str | None = None,
     warm: bool = False,
 ) -> Callable[[Callable[..., None]], Stage]:
-    """Declare a stage; see the module docstring. `version` forces invalidation when bumped.
+    """Declare a stage; see the module docstring. `params` defaults to `Params` (no
+    parameters); `version` forces invalidation when bumped.
 
     warm=True marks a stage that loads something big (a model) through `ctx.warm`: executors
     keep it in a long-lived worker (a Ray actor under the Ray executor) across meshes.
     """
     if scope not in ("per_mesh", "all_meshes"):
         raise ValueError(f"scope must be 'per_mesh' or 'all_meshes', got {scope!r}")
+    from .params import Params  # pydantic: imported with the stage modules, not by the driver
+
+    params = Params if params is None else params
     if not (isinstance(params, type) and issubclass(params, Params)):
         raise TypeError("params must be a subclass of pipeline.Params")
     parsed = {k: Input(v) if isinstance(v, str) else v for k, v in (inputs or {}).items()}
@@ -164,3 +173,19 @@ def stage(
         )
 
     return wrap
+
+
+def load_stage(package: str, name: str) -> Stage:
+    """Import `package.name` and return the Stage it declares under that name."""
+    module_name = f"{package}.{name}"
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name not in (module_name, package):
+            raise
+        raise LookupError(f"no stage module {module_name}") from exc
+    stages = [v for v in vars(module).values() if isinstance(v, Stage) and v.module == module_name]
+    match = [s for s in stages if s.name == name]
+    if not match:
+        raise LookupError(f"module {module_name} declares no stage named {name!r}")
+    return match[0]

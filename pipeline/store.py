@@ -16,6 +16,8 @@ Layout under the store root (default `artifacts/`)::
                                              names the output's file or folder
     pins.json                     keys kept by `gc` whatever DAGs reference
     cache/stat.json               digests of external files by (inode, size, mtime)
+    cache/stages.json             stage declarations, parameters and code fingerprints, by the
+                                  stat of their source files (see declarations.py)
 
 An output record (in manifests and DAG states) is
 ``{"file": name, "kind": "file"|"dir", "digest": d, "files": [[relpath, digest, size,
@@ -48,7 +50,7 @@ def _shard(root: Path, name: str, suffix: str = "") -> Path:
     return Path(f"{root}/{name[:2]}/{name}{suffix}")
 
 
-def _atomic_write(path: Path, text: str) -> None:
+def atomic_write(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_text(text)
@@ -86,6 +88,11 @@ class Store:
         self._can_link: bool | None = None
 
     # --- paths ---------------------------------------------------------------------------
+    @property
+    def declarations_path(self) -> Path:
+        """The declaration cache of the DAGs run on this store (`declarations.py`)."""
+        return self.root / "cache" / "stages.json"
+
     def manifest_path(self, key: str) -> Path:
         return _shard(self.root / "runs", key, ".json")
 
@@ -130,7 +137,7 @@ class Store:
 
     def write_manifest(self, manifest: dict) -> int:
         path = self.manifest_path(manifest["key"])
-        _atomic_write(path, json.dumps(manifest, sort_keys=True))
+        atomic_write(path, json.dumps(manifest, sort_keys=True))
         return path.stat().st_mtime_ns
 
     def valid_outputs(self, key: str, cached: dict | None = None,
@@ -300,7 +307,7 @@ class Store:
                 return
         except FileNotFoundError:
             pass
-        _atomic_write(path, key)
+        atomic_write(path, key)
 
     def producer_of(self, digest: str) -> str | None:
         try:
@@ -329,7 +336,7 @@ class Store:
             return {"dag": dag, "nodes": {}}
 
     def write_dag_state(self, dag: str, state: dict) -> None:
-        _atomic_write(self.dag_state_path(dag), json.dumps(state, sort_keys=True))
+        atomic_write(self.dag_state_path(dag), json.dumps(state, sort_keys=True))
 
     def dag_states(self) -> list[dict]:
         states = []
@@ -368,7 +375,7 @@ class Store:
                 pins.pop(key, None)
             else:
                 pins[key] = note
-            _atomic_write(self.root / "pins.json", json.dumps(pins, indent=1, sort_keys=True))
+            atomic_write(self.root / "pins.json", json.dumps(pins, indent=1, sort_keys=True))
 
     # --- gc and verify -------------------------------------------------------------------
     def all_manifest_keys(self) -> list[str]:
