@@ -42,8 +42,6 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import yaml
-
 from .context import MeshEntry
 from .declarations import CachedStage, DeclarationCache, InvalidParams
 from .stage import Input, MeshSource, Stage, load_stage
@@ -145,12 +143,16 @@ class _Lines:
 
     @cached_property
     def lines(self) -> dict[tuple, int]:
+        import yaml  # a DAG the declaration cache has seen is loaded without PyYAML
+
         self._lines: dict[tuple, int] = {}
         with contextlib.suppress(yaml.YAMLError):
             self._walk(yaml.compose(self.text), ())
         return self._lines
 
     def _walk(self, node: Any, path: tuple) -> None:
+        import yaml
+
         self._lines.setdefault(path, node.start_mark.line + 1)
         if isinstance(node, yaml.MappingNode):
             for k, v in node.value:
@@ -221,8 +223,9 @@ def _make_importable(package: str, start: Path) -> None:
 
 def load_dag(path: Path | str, cache: Path | None = None) -> Dag:
     """Load and validate a DAG file. `cache`: the declaration cache file (`declarations.py`;
-    `Store.declarations_path`), so that unchanged stage modules are not imported; None: this
-    process only. Runs save it (`Runner.run`)."""
+    `Store.declarations_path`), so that unchanged stage modules are not imported and an
+    unchanged DAG file is not parsed again; None: this process only. Runs save it
+    (`Runner.run`)."""
     path = Path(path).resolve()
     file = str(path)
     try:
@@ -230,12 +233,8 @@ def load_dag(path: Path | str, cache: Path | None = None) -> Dag:
     except FileNotFoundError:
         raise DagError(f"{file}: DAG file not found; give the path of a YAML file such as "
                        f"dags/smoke.yaml") from None
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f":{mark.line + 1}" if mark else ""
-        raise DagError(f"{file}{line}: not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    declarations = DeclarationCache(cache)
+    raw = declarations.dag(text, lambda t: _parse_yaml(t, file))
     lines = _Lines(text, file)
     if not isinstance(raw, dict):
         raise lines.error((), "a DAG file is a mapping with keys name, meshes, stages")
@@ -258,7 +257,6 @@ def load_dag(path: Path | str, cache: Path | None = None) -> Dag:
         raise lines.error(("stages_package",), f"a Python package name, got {package!r}")
     _make_importable(package, path.parent)
     root = project_root(package)
-    declarations = DeclarationCache(cache)
     if root is None and importlib.util.find_spec(package.split(".")[0]) is not None:
         raise lines.error(("stages_package",), f"{package.split('.')[0]} is a namespace "
                           "package; give it an __init__.py (its folder's parent is the project "
@@ -280,6 +278,17 @@ def load_dag(path: Path | str, cache: Path | None = None) -> Dag:
     _validate_params(lines, dag)
     _validate_wiring(lines, dag)
     return dag
+
+
+def _parse_yaml(text: str, file: str) -> Any:
+    import yaml  # only for a DAG file the declaration cache has not seen
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark else ""
+        raise DagError(f"{file}{line}: not valid YAML: {getattr(exc, 'problem', exc)}") from None
 
 
 def _load_meshes(lines: _Lines, raw: Any, base: Path) -> tuple[list[MeshEntry], dict]:

@@ -1,5 +1,6 @@
 """The declaration cache: what the driver needs of each stage module, kept between processes, so
-that planning an unchanged DAG imports no stage module (nor pydantic, nor what stages import).
+that planning an unchanged DAG imports no stage module (nor pydantic, nor what stages import),
+and the parsed DAG files, by their text's digest (nor PyYAML).
 
 For each stage module it keeps the stage's declaration (name, inputs, outputs, scope,
 resources, version, warm, the names of its parameters and of its path parameters), its code
@@ -8,9 +9,11 @@ An entry holds while every source file its fingerprint read, and every project f
 listing decided where an import comes from, has the (mtime, size, inode) it had; the whole cache
 holds while the Python version, the engine's own files and the site-packages folders (any
 install or upgrade changes them) are unchanged. An entry whose files or folders changed less
-than FRESH_SECONDS before it was made is not kept: a second change within one timestamp tick
-would not show. A missing, unreadable or malformed cache file or entry is ignored: the stage
-module is imported again.
+than FRESH_SECONDS before it was made is not kept (a second change within one timestamp tick
+would not show), nor one made from a module this process had loaded before the DAG load began
+(a long-lived process may hold code older than its files). The file's first line is the digest
+of the rest: a missing, unreadable, damaged or malformed cache file or entry is ignored (the
+stage module is imported again, the DAG file parsed again).
 
 A stage read from the cache imports its module only when its Python objects are needed: its
 parameters model (to run it) or its mesh source's `companions` function (to hash a mesh file's
@@ -19,21 +22,30 @@ companions).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from .hashing import FRESH_SECONDS, CodeFingerprint, canonical_json, code_fingerprint
+from .hashing import (
+    FRESH_SECONDS,
+    CodeFingerprint,
+    canonical_json,
+    code_fingerprint,
+    digest_bytes,
+    module_name,
+)
 from .stage import Input, MeshSource, Resources, Stage, load_stage
 from .store import atomic_write
 
-FORMAT = 1  # of the cache file; bumped when what an entry holds changes
 PARAMS_KEPT = 1000  # validated parameter sets kept per stage module (the oldest go first)
+DAGS_KEPT = 64  # parsed DAG files kept (the oldest go first)
 
 
 class InvalidParams(ValueError):
@@ -58,8 +70,8 @@ class Companions:
 
 @dataclass(frozen=True)
 class CachedStage:
-    """A stage's declaration as the cache kept it: what planning and keying read. `params` and
-    `fn` import the stage module (the live `Stage`) on first use."""
+    """A stage's declaration as the cache kept it: what planning and keying read. `params` (the
+    parameters model) imports the stage module (the live `Stage`) on first use."""
 
     name: str
     module: str
@@ -81,10 +93,6 @@ class CachedStage:
     def params(self) -> Any:
         return self.live.params
 
-    @property
-    def fn(self) -> Any:
-        return self.live.fn
-
 
 def _sig(path: Path) -> list[int] | None:
     try:
@@ -95,9 +103,11 @@ def _sig(path: Path) -> list[int] | None:
 
 
 def _environment() -> dict[str, Any]:
+    """What every entry depends on besides its own files: the interpreter, the engine's source
+    files and the installed packages."""
     engine = Path(__file__).parent
     packages = sorted(p for p in sys.path if p.endswith(("site-packages", "dist-packages")))
-    return {"format": FORMAT, "python": sys.version,
+    return {"python": sys.version,
             "engine": {p.name: _sig(p) for p in sorted(engine.glob("*.py"))},
             "packages": {p: _sig(Path(p)) for p in packages}}
 
@@ -166,23 +176,52 @@ class DeclarationCache:
 
     def __init__(self, path: Path | None):
         self.path = path
-        self._modules: dict[str, dict] | None = None  # the file's entries, by module
+        self._data: dict[str, Any] | None = None  # the file: {env, modules, dags}
         self._entries: dict[str, _Entry | None] = {}  # checked this process, by module
         self._dirty = False
+        # Modules loaded before: their code may predate their files (a long-lived process), so
+        # an entry that involves one is used here but not kept.
+        self._preloaded = set(sys.modules)
+
+    def _file(self) -> dict[str, Any]:
+        if self._data is None:
+            self._data = {"env": None, "modules": {}, "dags": {}}
+            if self.path is not None:
+                env = _environment()
+                self._data["env"] = env
+                try:  # the first line is the digest of the rest: a damaged file is not trusted
+                    check, _, body = self.path.read_text().partition("\n")
+                    data = json.loads(body) if digest_bytes(body.encode()) == check else None
+                except (OSError, ValueError):
+                    return self._data
+                if isinstance(data, dict) and data.get("env") == env and all(
+                        isinstance(data.get(k), dict) for k in ("modules", "dags")):
+                    self._data = data
+        return self._data
 
     def _file_modules(self) -> dict[str, dict]:
-        if self._modules is None:
-            self._modules = {}
-            if self.path is not None:
-                self._env = _environment()
-                try:
-                    data = json.loads(self.path.read_text())
-                except (OSError, ValueError):
-                    return self._modules
-                if isinstance(data, dict) and data.get("env") == self._env \
-                        and isinstance(data.get("modules"), dict):
-                    self._modules = data["modules"]
-        return self._modules
+        return self._file()["modules"]
+
+    def dag(self, text: str, parse: Callable[[str], Any]) -> Any:
+        """`parse(text)` (a DAG file's YAML), kept by the text's digest when JSON gives it back
+        exactly (a YAML date or set, or a key that is not text, is parsed every time). Each call
+        returns objects of its own: loading a DAG changes them."""
+        key = digest_bytes(text.encode())
+        dags = self._file()["dags"]
+        if isinstance(dags.get(key), str):
+            with contextlib.suppress(ValueError):
+                return json.loads(dags[key])
+        raw = parse(text)
+        try:
+            kept = json.dumps(raw)
+        except (TypeError, ValueError):
+            return raw
+        if json.loads(kept) == raw:
+            dags[key] = kept
+            while len(dags) > DAGS_KEPT:
+                del dags[next(iter(dags))]
+            self._dirty = True
+        return raw
 
     def _entry(self, module: str, root: Path) -> _Entry | None:
         if module not in self._entries:
@@ -227,7 +266,8 @@ class DeclarationCache:
         self._entries[module] = _Entry(raw, _cached_stage(module, raw["stage"]), code)
         sigs = [*raw["files"].values(), *raw["folders"].values()]
         settled = time.time_ns() - int(FRESH_SECONDS * 1e9)
-        if all(sig is not None and sig[0] < settled for sig in sigs):
+        if all(sig is not None and sig[0] < settled for sig in sigs) and \
+                not any(module_name(rel) in self._preloaded for rel in code.modules):
             self._file_modules()[module] = raw
             self._dirty = True
 
@@ -242,8 +282,9 @@ class DeclarationCache:
         recorded. Raises InvalidParams."""
         entry = self._entries.get(stage.module)
         key = _values_key(stage, values)
-        if entry is not None and key is not None and key in entry.raw["params"]:
-            return dict(entry.raw["params"][key])
+        kept = entry.raw["params"] if entry is not None else {}
+        if key is not None and isinstance(kept.get(key), dict):
+            return dict(kept[key])
         from pydantic import ValidationError
 
         try:
@@ -254,7 +295,6 @@ class DeclarationCache:
             got = repr(err["input"]) if "input" in err and loc else None
             raise InvalidParams(loc, err["msg"], got) from None
         if entry is not None and key is not None:
-            kept = entry.raw["params"]
             kept[key] = dumped
             while len(kept) > PARAMS_KEPT:
                 del kept[next(iter(kept))]
@@ -264,6 +304,6 @@ class DeclarationCache:
     def save(self) -> None:
         if not self._dirty or self.path is None:
             return
-        text = json.dumps({"env": self._env, "modules": self._file_modules()})
-        atomic_write(self.path, text)
+        body = json.dumps(self._file())
+        atomic_write(self.path, f"{digest_bytes(body.encode())}\n{body}")
         self._dirty = False

@@ -75,17 +75,16 @@ class StatCache:
         return self._entries
 
     def digest(self, path: Path) -> str:
-        path = Path(os.path.abspath(path))
-        st = path.stat()
+        key = os.path.abspath(path)
+        st = os.stat(key)
         if stat.S_ISDIR(st.st_mode):
-            return self.digest_dir(path)
+            return self.digest_dir(Path(key))
         sig = [st.st_ino, st.st_size, st.st_mtime_ns]
         entries = self._load()
-        key = str(path)
         hit = entries.get(key)
         if hit is not None and hit[:3] == sig:
             return hit[3]
-        value = digest_file(path)
+        value = digest_file(Path(key))
         if time.time() - st.st_mtime_ns / 1e9 > FRESH_SECONDS:
             entries[key] = [*sig, value]
         else:
@@ -171,6 +170,12 @@ def _module_info(path: Path, module: str, is_package: bool) -> tuple[str, list[s
     value = digest_bytes(ast.dump(tree, include_attributes=False).encode())
     _ast_cache[str(path)] = (sig, value, imports)
     return value, imports
+
+
+def module_name(relpath: str) -> str:
+    """The dotted name of the module at `relpath` (a path of CodeFingerprint.modules)."""
+    name = relpath.removesuffix(".py").replace("/", ".")
+    return name.removesuffix(".__init__")
 
 
 def _find_source(root: Path, module: str) -> tuple[Path, bool] | None:

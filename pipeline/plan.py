@@ -8,6 +8,15 @@ The cache key of a run is the digest of::
 
 so equal keys mean equal work: the stored result is restored instead of recomputed, and an
 upstream re-run whose output is byte-identical changes no downstream key (early cutoff).
+
+A re-run reuses the keys of the DAG's run record instead of hashing them again. The basis of a
+plan is the digest of everything but upstream outputs that enters its keys (the DAG file, the
+mesh ids and sources, the stage parts). The end of a run of the whole DAG in which every run got
+its outputs stamps every run's record with the basis: then each recorded key was made from its
+upstream runs' recorded outputs. Any other save (part of the DAG, a failure, a save during the
+run, an older engine) records runs without the stamp. So a run whose record and whose upstream
+runs' records carry this plan's basis, and whose upstream runs restored their recorded outputs,
+has its recorded key. (A change to how keys are made bumps SCHEMA, which is in every stage part.)
 """
 
 from __future__ import annotations
@@ -36,8 +45,9 @@ class Node:
     instance: Instance
     mesh: MeshEntry | None
     deps: dict[str, Any] = field(default_factory=dict)  # input -> Node | {mesh: Node} | None
+    id: str = field(init=False)  # "instance@mesh", "instance@*" for a run over all meshes
     key: str | None = None
-    fields: dict[str, Any] | None = None
+    inputs: dict[str, Any] | None = None  # the input digests of the key (None while unknown)
     outputs: dict[str, dict] | None = None
     state: str = "pending"  # pending | restored | ran | failed | skipped | not_run
     from_remote: bool = False  # restored from the remote cache, not from the local store
@@ -45,9 +55,8 @@ class Node:
     log: str = ""
     seconds: float = 0.0
 
-    @property
-    def id(self) -> str:
-        return f"{self.instance.name}@{self.mesh.id if self.mesh else '*'}"
+    def __post_init__(self) -> None:
+        self.id = f"{self.instance.name}@{self.mesh_id}"
 
     @property
     def mesh_id(self) -> str:
@@ -152,6 +161,8 @@ class KeyMaker:
 
     def __init__(self, dag: Dag, store: Store):
         self.dag, self.store = dag, store
+        self.recorded: dict[str, dict] | None = None  # the DAG's run record, by node id
+        self.stamp: str | None = None  # this plan's basis (16 hex digits) as records carry it
         self._code: dict[str, CodeFingerprint] = {}
         self._static: dict[tuple[str, str], tuple[str, dict]] = {}
         self._sources: dict[str, str] = {}
@@ -161,22 +172,24 @@ class KeyMaker:
             self._code[module] = self.dag.declarations.code(module, self.dag.project_root)
         return self._code[module]
 
-    def params_json(self, node: Node) -> dict:
-        values = self.dag.params_json(node.instance.name, node.mesh.id if node.mesh else None)
-        for name in node.instance.stage.path_params:
+    def params_json(self, inst: Instance, mesh_id: str | None) -> dict:
+        values = self.dag.params_json(inst.name, mesh_id)
+        for name in inst.stage.path_params:
             if values.get(name) is not None:
                 values[name] = {"digest": self.store.stat_cache.digest(Path(values[name]))}
         return values
 
     def static(self, node: Node) -> tuple[str, dict]:
-        inst = node.instance
-        mesh_id = node.mesh.id if node.mesh else ""
-        variant = mesh_id if inst.name in self.dag.mesh_params.get(mesh_id, {}) else ""
-        cache_key = (inst.name, variant)
+        return self._static_of(node.instance, node.mesh.id if node.mesh else None)
+
+    def _static_of(self, inst: Instance, mesh_id: str | None) -> tuple[str, dict]:
+        overrides = self.dag.mesh_params.get(mesh_id) if mesh_id else None
+        cache_key = (inst.name, mesh_id if overrides and inst.name in overrides else "")
         if cache_key not in self._static:
             stage = inst.stage
             fields = {"schema": SCHEMA, "stage": stage.name, "version": stage.version,
-                      "code": self.code(stage.module).digest, "params": self.params_json(node)}
+                      "code": self.code(stage.module).digest,
+                      "params": self.params_json(inst, cache_key[1] or None)}
             self._static[cache_key] = (canonical_json(fields), fields)
         return self._static[cache_key]
 
@@ -195,41 +208,72 @@ class KeyMaker:
     def input_digests(self, node: Node) -> dict[str, Any] | None:
         """Digests of the node's inputs, or None while an upstream result is unknown."""
         out: dict[str, Any] = {}
+        wiring = node.instance.wiring
         for name, dep in node.deps.items():
-            if dep is None:
+            if isinstance(dep, Node):
+                if dep.outputs is None:
+                    return None
+                out[name] = dep.outputs[wiring[name].output]["digest"]  # type: ignore[union-attr]
+            elif dep is None:
                 out[name] = None
             elif isinstance(dep, MeshSource):
                 if node.mesh is None:
                     raise PlanError(f"{node.id}: a MeshSource input needs a per-mesh stage")
                 out[name] = self.source_digest(node.mesh, dep)
-            elif isinstance(dep, Node):
-                if dep.outputs is None:
-                    return None
-                out[name] = dep.outputs[self._wire(node, name).output]["digest"]
             else:
                 digests = {}
+                output = wiring[name].output  # type: ignore[union-attr]
                 for m, n in dep.items():
                     if n.outputs is None:
                         return None
-                    digests[m] = n.outputs[self._wire(node, name).output]["digest"]
+                    digests[m] = n.outputs[output]["digest"]
                 out[name] = digests
         return out
 
-    @staticmethod
-    def _wire(node: Node, name: str) -> Wire:
-        return node.instance.wiring[name]  # type: ignore[return-value]
+    def basis(self) -> str:
+        """The digest of what enters the DAG's keys besides upstream runs' outputs: the DAG file
+        (wiring, seed, instances), the mesh ids and sources, the stage parts of every instance
+        (with each mesh's parameter overrides)."""
+        statics: dict[str, str] = {}  # "instance@mesh" (mesh "" where no override): stage part
+        sources: dict[str, str] = {}
+        for name, inst in self.dag.instances.items():
+            variants = [m for m, per in self.dag.mesh_params.items() if name in per]
+            for m in [None, *variants]:
+                statics[f"{name}@{m or ''}"] = self._static_of(inst, m)[0]
+            for spec in inst.wiring.values():
+                if isinstance(spec, MeshSource) and inst.stage.scope == "per_mesh":
+                    for m in self.dag.instance_meshes(name):
+                        sources[m] = self.source_digest(self.dag.mesh(m), spec)
+        return digest_json({"dag": self.store.stat_cache.digest(self.dag.path),
+                            "meshes": self.dag.mesh_ids, "sources": sources,
+                            "statics": statics})
+
+    def _stamped(self, node: Node) -> dict | None:
+        """The node's run record when it carries this plan's basis (see the module docstring)."""
+        record = self.recorded.get(node.id) if self.recorded is not None else None
+        return record if record is not None and record.get("basis") == self.stamp else None
 
     def key(self, node: Node) -> bool:
-        """Fill node.key and node.fields; False while an upstream result is unknown."""
+        """Fill node.key and node.inputs; False while an upstream result is unknown."""
+        record = self._stamped(node)
+        if record is not None and all((r := self._stamped(d)) is not None
+                                      and d.outputs is r["outputs"] for d in node.upstream()):
+            node.key, node.inputs = record["key"], None
+            return True
         inputs = self.input_digests(node)
         if inputs is None:
             return False
-        static_json, static_fields = self.static(node)
         seed = derive_seed(self.dag.seed, node.mesh_id, node.instance.stage.name)
         node.key = digest_bytes(
-            f"{static_json}|{canonical_json(inputs)}|{seed}".encode())
-        node.fields = {**static_fields, "inputs": inputs, "seed": seed}
+            f"{self.static(node)[0]}|{canonical_json(inputs)}|{seed}".encode())
+        node.inputs = inputs
         return True
+
+    def fields(self, node: Node) -> dict[str, Any]:
+        """The fields of a keyed node's key, as its manifest records them."""
+        inputs = node.inputs if node.inputs is not None else self.input_digests(node)
+        seed = derive_seed(self.dag.seed, node.mesh_id, node.instance.stage.name)
+        return {**self.static(node)[1], "inputs": inputs, "seed": seed}
 
 
 def input_paths(store: Store, node: Node) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -43,13 +43,17 @@ POLL_S = 0.5  # how often the driver looks at finished runs, progress and free m
 def _gc_paused():
     """Building the plan, reading the DAG's record and restoring cached runs allocate many
     objects that all stay alive, so cyclic collections there find nothing and only cost time
-    (decoding the 3.5 MB record of 9000 runs: 0.053 s with the collector on, 0.036 s off)."""
+    (decoding the 3.5 MB record of 9000 runs: 0.053 s with the collector on, 0.036 s off).
+    Afterwards they go straight to the oldest generation (freeze, then unfreeze: two list
+    splices), where the next young collection does not walk them all once more (0.011 s)."""
     enabled = gc.isenabled()
     gc.disable()
     try:
         yield
     finally:
         if enabled:
+            gc.freeze()
+            gc.unfreeze()
             gc.enable()
 
 
@@ -112,6 +116,10 @@ class Runner:
         self.display = display or QuietDisplay()
         self.echo_log, self.pinned = echo_log, pinned
         self.keys = KeyMaker(dag, store)
+        self.whole = not targets and not meshes  # the plan is every run of the DAG
+        with _gc_paused():
+            self.keys.stamp = self.keys.basis()[:16]
+        self.keys.recorded = dict(self.state["nodes"])  # a copy: saves replace its entries
 
     # --- shared resolution ---------------------------------------------------------------
     def _restore(self, node: Node, discard: bool = True) -> bool:
@@ -136,6 +144,7 @@ class Runner:
     def _spec(self, node: Node, cpus: int) -> RunSpec:
         """The run spec of `node`, to run with `cpus` threads (not part of its key)."""
         paths, entries = input_paths(self.store, node)
+        fields = self.keys.fields(node)
         stage = node.instance.stage
         params = self.dag.params_for(node.instance.name, node.mesh.id if node.mesh else None)
         return RunSpec(
@@ -143,8 +152,8 @@ class Runner:
             stage_name=stage.name, instance=node.instance.name, dag=self.dag.name,
             mesh=node.mesh, params=params.model_dump(mode="python"),
             meshes=self.dag.meshes if stage.scope == "all_meshes" else [],
-            inputs=paths, manifest_inputs=entries, fields=node.fields,
-            code_modules=self.keys.code(stage.module).modules, seed=node.fields["seed"],
+            inputs=paths, manifest_inputs=entries, fields=fields,
+            code_modules=self.keys.code(stage.module).modules, seed=fields["seed"],
             cpus=cpus, gpus=stage.resources.gpus, warm=stage.warm,
             force=node.instance.name in self.force,
             pinned=self.pinned, echo_log=self.echo_log,
@@ -178,7 +187,7 @@ class Runner:
         if manifest is None:
             return ["previous run no longer in the store"]
         new_modules = self.keys.code(node.instance.stage.module).modules
-        return diff_fields(manifest["fields"], node.fields, manifest.get("code_modules"),
+        return diff_fields(manifest["fields"], self.keys.fields(node), manifest.get("code_modules"),
                            new_modules) or ["key changed"]
 
     def explain(self, instance: str, mesh: str | None) -> list[str]:
@@ -201,7 +210,7 @@ class Runner:
         assert self.remote is not None, "Runner.pull needs a remote"
         missing = [node for node in self.plan.nodes
                    if any(d.outputs is None for d in node.upstream()) or not self._restore(node)]
-        self._save_state()
+        self._save_state(closing=True)
         self.store.stat_cache.save()
         self.dag.declarations.save()
         return missing
@@ -361,7 +370,7 @@ class Runner:
             summary.failed += node.state == "failed"
             summary.skipped += node.state == "skipped"
             summary.not_run += node.state == "not_run"
-        self._save_state()
+        self._save_state(closing=True)
         self.store.stat_cache.save()
         self.dag.declarations.save()
         summary.seconds = time.time() - start
@@ -383,21 +392,27 @@ class Runner:
         node.outputs = result.outputs
         node.state = "ran" if result.computed else "restored"
 
-    def _save_state(self) -> None:
-        """Record the latest run of every node (for status, explain and gc) and its views."""
+    def _save_state(self, closing: bool = False) -> None:
+        """Record the latest run of every node (for status, explain and gc) and its views.
+        `closing` (the end of a run or pull): when that run covered the whole DAG and every run
+        has its outputs, every run's record is stamped with the plan's basis (see plan.py); a
+        run recorded otherwise has no stamp."""
         nodes = self.state["nodes"]
         fresh_views = not (self.store.root / "views" / self.dag.name).exists()
+        closed = closing and self.whole and all(n.outputs is not None for n in self.plan.nodes)
         changed = False
         for node in self.plan.nodes:
             if node.outputs is None:
                 continue
             prev = nodes.get(node.id)
-            if prev is None or prev.get("key") != node.key or prev.get("outputs") != node.outputs:
+            moved = (prev is None or prev.get("key") != node.key
+                     or prev.get("outputs") != node.outputs)
+            if moved or (closed and prev.get("basis") != self.keys.stamp):
                 mtime = self.store.manifest_path(node.key).stat().st_mtime_ns
-                nodes[node.id] = {"key": node.key, "manifest_mtime_ns": mtime,
-                                  "outputs": node.outputs}
+                entry = {"key": node.key, "manifest_mtime_ns": mtime, "outputs": node.outputs}
+                nodes[node.id] = {**entry, "basis": self.keys.stamp} if closed else entry
                 changed = True
-            elif not fresh_views:
+            if not (moved or fresh_views):
                 continue
             for record in node.outputs.values():
                 self.store.update_view(self.dag.name, node.mesh_id, node.instance.name,

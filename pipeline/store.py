@@ -84,6 +84,7 @@ class GcReport:
 class Store:
     def __init__(self, root: Path | str):
         self.root = Path(os.path.abspath(root))
+        self._runs, self._outputs = f"{self.root}/runs", f"{self.root}/outputs"  # hot paths
         self.stat_cache = StatCache(self.root / "cache" / "stat.json")
         self._can_link: bool | None = None
 
@@ -148,7 +149,7 @@ class Store:
         manifest on disk, the manifest is not read again.
         """
         try:
-            mtime = os.stat(f"{self.root}/runs/{key[:2]}/{key}.json").st_mtime_ns
+            mtime = os.stat(f"{self._runs}/{key[:2]}/{key}.json").st_mtime_ns
         except FileNotFoundError:
             return None
         if cached and cached.get("key") == key and cached.get("manifest_mtime_ns") == mtime:
@@ -168,7 +169,7 @@ class Store:
         (or always, with full=True). A corrupted file is removed from the store unless
         `discard` is False (inspection reads only)."""
         d = record["digest"]
-        base = f"{self.root}/outputs/{d[:2]}/{d}/{record['file'].rstrip('/')}"
+        base = f"{self._outputs}/{d[:2]}/{d}/{record['file'].rstrip('/')}"
         ok = True
         for rel, digest, size, mtime_ns, ino in record["files"]:
             path = f"{base}/{rel}" if rel else base

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from .context import Context, MeshEntry
+from .hashing import module_name
 from .stage import Stage, path_fields
 from .store import SCHEMA, Store
 
@@ -81,17 +82,12 @@ def _store(root: str) -> Store:
     return _stores[root]
 
 
-def _module_name(relpath: str) -> str:
-    name = relpath.removesuffix(".py").replace("/", ".")
-    return name.removesuffix(".__init__")
-
-
 def import_stage(spec: RunSpec) -> Stage:
     """Import the stage module. In a long-lived process (inline executor), project modules whose
     source changed since they were loaded are reloaded first, so the code that runs is the code
     the key fingerprinted."""
     stale = [m for rel, digest in spec.code_modules.items()
-             if (m := _module_name(rel)) in sys.modules and _loaded.get(m, digest) != digest]
+             if (m := module_name(rel)) in sys.modules and _loaded.get(m, digest) != digest]
     if stale and spec.module in sys.modules and spec.module not in stale:
         stale.append(spec.module)  # it may hold names imported from a reloaded module
     for name in sorted(stale, key=lambda m: m == spec.module):
@@ -106,8 +102,8 @@ def import_stage(spec: RunSpec) -> Stage:
 
 def _remember_loaded(spec: RunSpec) -> None:
     for rel, digest in spec.code_modules.items():
-        if _module_name(rel) in sys.modules:
-            _loaded[_module_name(rel)] = digest
+        if module_name(rel) in sys.modules:
+            _loaded[module_name(rel)] = digest
 
 
 _pinned: tuple[int, int] | None = None

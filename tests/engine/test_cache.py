@@ -208,3 +208,51 @@ def test_force_rerun_gives_identical_digests(env):
     assert env.ran(summary) == {"double@a", "double@b"}
     assert {n.id: n.outputs["data"]["digest"] for n in summary.nodes if "data" in
             (n.outputs or {})} == {k: v["data"]["digest"] for k, v in first.items() if "data" in v}
+
+
+def _keys(env, reuse: bool) -> dict[str, str]:
+    """The key of every run as `gloss status` finds it, reusing the record's keys or not."""
+    runner = env.runner()
+    if not reuse:
+        runner.keys.recorded = None
+    return {s.node.id: s.node.key for s in runner.status()}
+
+
+def _stamped(env) -> set[str]:
+    """The runs whose record carries a basis stamp (see pipeline/plan.py)."""
+    return {n for n, entry in env.store.read_dag_state("t")["nodes"].items() if "basis" in entry}
+
+
+def test_a_rerun_reuses_recorded_keys_only_from_records_stamped_with_its_basis(env):
+    env.run()
+    assert _stamped(env) == ALL  # a run of the whole DAG: every record stamped
+    assert _keys(env, reuse=True) == _keys(env, reuse=False)
+    # A run of part of the DAG leaves the runs it did not cover recorded from older inputs: what
+    # it records has no stamp, and the runs below it make their keys again.
+    env.write(env.dag_path.read_text().replace("double: {}", "double: {params: {factor: 3}}"))
+    assert env.ran(env.run(targets=["double"])) == {"double@a", "double@b"}
+    assert _stamped(env) == ALL - {"double@a", "double@b"}
+    assert env.ran(env.run()) == {"length@a", "length@b"}
+    assert _stamped(env) == ALL
+    # An input file whose content changes: another basis, every key made again.
+    (env.root / "a.txt").write_text("alpha, longer")
+    assert env.ran(env.run()) == {"source@a", "double@a", "length@a"}
+    assert _keys(env, reuse=True) == _keys(env, reuse=False)
+    # An upstream output restored from its manifest, not from the record (the manifest was
+    # written again): the runs below it make their keys again.
+    node = env.store.read_dag_state("t")["nodes"]["double@b"]
+    manifest = env.store.manifest_path(node["key"])
+    os.utime(manifest, ns=(manifest.stat().st_atime_ns, manifest.stat().st_mtime_ns + 1000))
+    runner = env.runner()
+    assert runner.run().ran == 0
+    reused = {n.id for n in runner.plan.nodes if n.inputs is None}
+    assert "double@b" in reused and "length@b" not in reused and "length@a" in reused
+    assert _keys(env, reuse=True) == _keys(env, reuse=False)
+    # A record an older engine rewrote has no stamp: its run and those below make their keys.
+    state = env.store.read_dag_state("t")
+    del state["nodes"]["length@a"]["basis"]
+    env.store.write_dag_state("t", state)
+    runner = env.runner()
+    assert runner.run().ran == 0
+    made = {n.id for n in runner.plan.nodes if n.inputs is not None}
+    assert {"length@a", "tail@a"} <= made and "double@a" not in made
