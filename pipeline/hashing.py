@@ -75,17 +75,16 @@ class StatCache:
         return self._entries
 
     def digest(self, path: Path) -> str:
-        path = Path(os.path.abspath(path))
-        st = path.stat()
+        key = os.path.abspath(path)
+        st = os.stat(key)
         if stat.S_ISDIR(st.st_mode):
-            return self.digest_dir(path)
+            return self.digest_dir(Path(key))
         sig = [st.st_ino, st.st_size, st.st_mtime_ns]
         entries = self._load()
-        key = str(path)
         hit = entries.get(key)
         if hit is not None and hit[:3] == sig:
             return hit[3]
-        value = digest_file(path)
+        value = digest_file(Path(key))
         if time.time() - st.st_mtime_ns / 1e9 > FRESH_SECONDS:
             entries[key] = [*sig, value]
         else:
@@ -119,11 +118,14 @@ class StatCache:
 class CodeFingerprint:
     """The digest of a stage's code: its module and every project module it imports.
 
-    modules maps a path relative to the project root to the digest of that module's AST.
+    modules maps a path relative to the project root to the digest of that module's AST;
+    folders are the project folders (relative paths, "." for the root) whose listing decided
+    where an import comes from: a module file added there could change the fingerprint.
     """
 
     digest: str
     modules: dict[str, str]
+    folders: tuple[str, ...] = ()
 
 
 _ast_cache: dict[str, tuple[tuple[int, int], str, list[str]]] = {}
@@ -170,6 +172,12 @@ def _module_info(path: Path, module: str, is_package: bool) -> tuple[str, list[s
     return value, imports
 
 
+def module_name(relpath: str) -> str:
+    """The dotted name of the module at `relpath` (a path of CodeFingerprint.modules)."""
+    name = relpath.removesuffix(".py").replace("/", ".")
+    return name.removesuffix(".__init__")
+
+
 def _find_source(root: Path, module: str) -> tuple[Path, bool] | None:
     base = root.joinpath(*module.split("."))
     if (base / "__init__.py").is_file():
@@ -189,6 +197,7 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
     functions count too.
     """
     seen: dict[str, str] = {}
+    folders: set[Path] = set()
     todo = [module]
     visited: set[str] = set()
     while todo:
@@ -199,6 +208,7 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
         parts = name.split(".")
         # Importing a.b.c runs a/__init__.py and a/b/__init__.py too.
         todo.extend(".".join(parts[:i]) for i in range(1, len(parts)))
+        folders.update(_deciding_folders(root, root.joinpath(*parts)))
         found = _find_source(root, name)
         if found is None:
             continue
@@ -206,4 +216,17 @@ def code_fingerprint(module: str, root: Path, exclude: tuple[str, ...] = ("pipel
         value, imports = _module_info(path, name, is_package)
         seen[path.relative_to(root).as_posix()] = value
         todo.extend(imports)
-    return CodeFingerprint(digest_json(sorted(seen.items())), dict(sorted(seen.items())))
+    return CodeFingerprint(digest_json(sorted(seen.items())), dict(sorted(seen.items())),
+                           tuple(sorted(f.relative_to(root).as_posix() for f in folders)))
+
+
+def _deciding_folders(root: Path, base: Path) -> list[Path]:
+    """The folders whose listing decides whether `base`.py or `base`/__init__.py exists: base's
+    parent (or, where it is missing, its nearest existing ancestor up to root) and base itself
+    when it is a folder."""
+    if base.is_dir():
+        return [base, base.parent]
+    folder = base.parent
+    while folder != root and not folder.is_dir():
+        folder = folder.parent
+    return [folder]
