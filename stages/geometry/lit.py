@@ -11,8 +11,10 @@ down -Z, +Y up, vertical field of view), so a pyrender depth and an Embree depth
 agree (`tests/geometry/test_lit.py`).
 
 `start_pyrender` is the one place that knows what pyrender 0.1.45 needs on this stack: the EGL
-platform chosen before OpenGL loads, the `np.infty` name numpy 2 removed, and a clear error
-naming the Debian packages when no EGL context starts.
+platform chosen before OpenGL loads, the `np.infty` name numpy 2 removed, room for all nine
+lights of the rig (pyrender draws at most `MAX_N_LIGHTS`, 4, directional lights, and with more
+the 4 nearest the mesh: 4 of the 6 dome lights, ties broken in an order that changes from scene
+to scene), and a clear error naming the Debian packages when no EGL context starts.
 """
 
 from __future__ import annotations
@@ -29,12 +31,16 @@ from stages.geometry.mesh import Mesh
 
 # Debian packages that give pyrender a headless EGL context without a GPU.
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2"
-# The studio rig in the camera frame: (direction the light travels towards, intensity).
-_RIG = (((-0.45, -0.6, -1.0), 4.5),   # key, from above right of the camera
-        ((0.8, -0.15, -0.6), 1.6),    # fill, from the left
-        ((0.1, -0.35, 1.0), 1.6))     # rim, from behind
-_DOME = 0.5  # intensity of each of the six axis lights (fixed in the world frame)
-_AMBIENT = 0.25
+# The studio rig in the camera frame: (direction the light travels towards, intensity). With
+# all nine lights drawn a matte 0.5 grey spans about 85-195 of 255 and a 0.9 white stays
+# below 250: the key models the shape, nothing a texture shows is clipped.
+_RIG = (((-0.45, -0.6, -1.0), 2.6),   # key, from above right of the camera
+        ((0.8, -0.15, -0.6), 0.7),    # fill, from the left
+        ((0.1, -0.35, 1.0), 1.0))     # rim, from behind
+_DOME = 0.15  # intensity of each of the six axis lights (fixed in the world frame)
+_DOME_AXES = np.vstack([np.eye(3), -np.eye(3)])
+_LIGHTS = len(_RIG) + len(_DOME_AXES)  # directional lights in every scene, all drawn
+_AMBIENT = 0.08
 _BACKGROUND = 0.03
 
 
@@ -60,6 +66,9 @@ def start_pyrender() -> Any:
             f"{os.environ.get('PYOPENGL_PLATFORM')}): install Mesa's EGL with "
             f"`apt-get install {EGL_PACKAGES}` (or the GPU driver's EGL)"
         ) from None
+    # A renderer sizes its shaders' light arrays by this module constant when it compiles them
+    # (at its first render), so every renderer made from here on draws every light of the rig.
+    pyrender.renderer.MAX_N_LIGHTS = max(pyrender.renderer.MAX_N_LIGHTS, _LIGHTS)
     return pyrender
 
 
@@ -88,7 +97,7 @@ class LitRenderer:
                                      bg_color=np.array([*(3 * [_BACKGROUND]), 0.0]))
         self._textured = None
         self.set_texture(albedo, material)
-        for axis in np.vstack([np.eye(3), -np.eye(3)]):
+        for axis in _DOME_AXES:
             self._scene.add(pyrender.DirectionalLight(intensity=_DOME), pose=_towards(axis))
         self._rig = [self._scene.add(pyrender.DirectionalLight(intensity=i)) for _, i in _RIG]
         self._camera = None

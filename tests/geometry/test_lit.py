@@ -10,7 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from stages.geometry.lit import LitRenderer, orbit_cameras, start_pyrender, turntable
+from stages.geometry import lit
+from stages.geometry.lit import LitRenderer, orbit_cameras, turntable
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from tests.geometry.render_meshes import load_shared, uv_sphere
 
@@ -53,9 +54,12 @@ def test_metallic_surfaces_show_highlights_a_dielectric_lacks():
     with LitRenderer(sphere, albedo, matte) as r:
         rough, _ = r.render(camera)
     on = np.isfinite(depth)
-    # a polished metal concentrates light: brighter peaks and more contrast over the sphere
-    assert np.percentile(metal[on].max(axis=1), 99.5) > np.percentile(rough[on].max(axis=1), 99.5)
-    assert metal[on].astype(float).std() > 1.5 * rough[on].astype(float).std()
+    # a polished metal concentrates light: brighter peaks, standing far above its median,
+    # where a matte surface's shading is broad
+    peak_metal, mid_metal = np.percentile(metal[on].max(axis=1), [99.5, 50])
+    peak_rough, mid_rough = np.percentile(rough[on].max(axis=1), [99.5, 50])
+    assert peak_metal > peak_rough
+    assert peak_metal - mid_metal > 2 * (peak_rough - mid_rough)
 
 
 def test_turntable_frames_differ_and_frame_the_mesh():
@@ -88,12 +92,28 @@ def test_a_failing_egl_start_is_one_clear_line():
                          "libgl1 libgl1-mesa-dri libgles2` (or the GPU driver's EGL)")
 
 
-def test_a_swapped_texture_renders_exactly_as_a_fresh_renderer(monkeypatch):
-    # pyrender draws at most 4 directional lights and, with more, the 4 nearest the mesh: 4 of
-    # the 6 dome lights, ties broken in an order that differs between scenes, so two fresh
-    # renderers differ too (by up to 80 levels on the smoke's urchin). With every light drawn
-    # the renders are deterministic and a swap must match a fresh renderer bit for bit.
-    monkeypatch.setattr(start_pyrender().renderer, "MAX_N_LIGHTS", 9)
+def test_fresh_renderers_draw_every_light_of_the_rig_identically(monkeypatch):
+    # pyrender 0.1.45 draws at most 4 directional lights and, with more, the 4 nearest the mesh:
+    # 4 of the 6 dome lights, ties broken in an order that differs between scenes, so fresh
+    # renderers differed (by up to 82 levels on the smoke's urchin) and the key, fill and rim
+    # lights were never drawn. start_pyrender raises the limit to the rig's 9 lights.
+    sphere = uv_sphere()
+    albedo = np.random.default_rng(1).random((32, 32, 3), dtype=np.float32)
+    camera = orbit_cameras(1, size=96)[0]
+    renders = []
+    for _ in range(4):
+        with LitRenderer(sphere, albedo) as r:
+            renders.append(r.render(camera)[0])
+    assert all(np.array_equal(renders[0], other) for other in renders[1:])
+    (key, _), *others = lit._RIG
+    monkeypatch.setattr(lit, "_RIG", ((key, 0.0), *others))
+    with LitRenderer(sphere, albedo) as r:
+        unkeyed = r.render(camera)[0]
+    # the key light (the brightest, above right of the camera) brightens what it faces
+    assert renders[0].astype(float).mean() > unkeyed.astype(float).mean() + 5
+
+
+def test_a_swapped_texture_renders_exactly_as_a_fresh_renderer():
     sphere = uv_sphere()
     rng = np.random.default_rng(0)
     shiny = np.zeros((32, 32, 3), np.float32)
