@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from pipeline import Params
 from pipeline.dag import load_dag
 from pipeline.executors import InlineExecutor
 from pipeline.runner import Runner
-from pipeline.stage import Params
 from pipeline.store import Store
 
 REPO = Path(__file__).resolve().parents[2]
