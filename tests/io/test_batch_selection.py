@@ -39,7 +39,8 @@ def _view(kinds: list[str], points: np.ndarray) -> ViewPatches:
         albedo=zeros, known=np.ones((count, SIDE, SIDE), np.uint8),
         coverage=np.ones((count, SIDE, SIDE), np.uint8),
         normals=np.stack([_normals(k, rng) for k in kinds]).astype(np.float16),
-        positions=zeros, prior=zeros, reference=np.zeros((8, 8, 3), np.float32),
+        positions=zeros, prior=zeros, features=np.zeros((count, SIDE, SIDE, 5), np.float16),
+        reference=np.zeros((8, 8, 3), np.float32),
         metas=[{"point": p.tolist(), "distance": 0.25, "fov": 0.5} for p in points])
 
 
