@@ -101,17 +101,18 @@ def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
     margin = summary["gloss"]["psnr_unseen"] - summary[best]["psnr_unseen"]
     lines.append(f"psnr_unseen margin over the best baseline ({best}): {margin:+.2f} dB "
                  f"(target +1.00)")
-    level = sum(m["gloss"]["ssim_unseen"] >= max(m[b]["ssim_unseen"] for b in UV_BASELINES)
+    level = sum(m["gloss"]["ssim_unseen"] >= max((m[b]["ssim_unseen"] for b in UV_BASELINES
+                                                   if b in m), default=-math.inf)
                 for m in per_mesh.values())
     lines.append(f"ssim_unseen not below the best UV-space baseline on {level} of "
                  f"{len(per_mesh)} meshes (target: 3 of 4)")
     for ablation in ABLATIONS:
         for mesh, m in per_mesh.items():
             if ablation in m:
-                worse = [k for k in ("psnr_unseen", "swd")
-                         if BETTER[k] * (m[ablation][k] - m["gloss"][k]) < 0]
-                lines.append(f"{ablation} on {mesh}: worse than gloss on "
-                             f"{', '.join(worse) or 'neither'} of psnr_unseen, swd")
+                diffs = {k: m[ablation][k] - m["gloss"][k] for k in ("psnr_unseen", "swd")}
+                worse = sum(BETTER[k] * d < 0 for k, d in diffs.items())
+                lines.append(f"{ablation} on {mesh}: worse than gloss on {worse} of 2 (psnr_unseen "
+                             f"{diffs['psnr_unseen']:+.2f} dB, swd {diffs['swd']:+.3f})")
     return lines
 
 
