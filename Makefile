@@ -18,6 +18,9 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm]'
+	@# Bytecode for the project's own modules, so that no `gloss` command compiles them (where
+	@# PYTHONDONTWRITEBYTECODE is set, Python would otherwise compile them on every start).
+	$(BIN)/python -m compileall -q pipeline stages
 	if command -v npm >/dev/null; then \
 	  npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10; \
 	else echo "npm not found: the glTF validator test will be skipped"; fi
