@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml Makefile
 	  else sudo apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; fi; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm]'
+	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm,serve]'
 	if command -v npm >/dev/null; then \
 	  npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10; \
 	else echo "npm not found: the glTF validator test will be skipped"; fi

@@ -1,0 +1,539 @@
+"""`gloss serve`: a local HTTP + WebSocket server for interactive texturing over a DAG's runs.
+
+    gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765]
+                [--mesh-instance I] [--model I] [--model-mesh ID] [--brush I] [--texture I|none]
+
+A session holds one mesh of the DAG, the DAG's trained model and brush, and a history of
+texture steps (`stages.apps.sessions`): every fill, brush and export is a pinned run of the
+store, the same fill stage `gloss fill` runs, and the history survives a restart.
+
+HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
+
+    GET    /api/health                          {"ok": true}
+    GET    /api/meshes                          the DAG's mesh ids
+    GET    /api/sessions                        the sessions of this store and DAG
+    POST   /api/sessions                        {"mesh": ID} -> 201, the session; opens it
+    GET    /api/sessions/{id}                   history, cursor, brushes, exports, queue
+    DELETE /api/sessions/{id}                   cancel its jobs, unpin its runs
+    POST   /api/sessions/{id}/fill              {"faces": [int], "brush": NAME?, "params": {}}
+    POST   /api/sessions/{id}/brush             {"name": NAME, "faces": [int], "view": ID?}
+    POST   /api/sessions/{id}/export            {"formats": ["glb" | "usdz"]}
+    POST   /api/sessions/{id}/undo | /redo      queued like the others
+    POST   /api/sessions/{id}/cancel            {"job": ID?}: that job, or all of the session's
+    GET    /api/sessions/{id}/jobs/{job}        a job's state and result
+    GET    /api/sessions/{id}/texture.png       the current albedo (16-bit sRGB PNG)
+    GET    /api/sessions/{id}/exports/{n}/{file} a file of export n
+    WS     /api/sessions/{id}/events            job events; takes the same operations as
+                                                {"type": "fill", ...}, and {"type": "ping"}
+
+Operations answer 202 with the job; a session runs one at a time, in order. Safety: the server
+binds to 127.0.0.1 by default; any other address needs the token printed at start, sent as
+`Authorization: Bearer TOKEN` (or `?token=TOKEN` on the WebSocket), compared in constant time.
+Bodies over `max_body` bytes are refused (413); no request names a path of the machine.
+
+The command itself is `stages.apps.serve_command` (so that other commands do not import FastAPI).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import ipaddress
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from stages.apps.sessions import Base, Job, SessionManager
+
+MAX_BODY = 4 * 2**20  # bytes of one request body or WebSocket message
+MAX_FACES = 2_000_000  # face indices of one selection
+NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$"
+FILE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+FILL_PATH_PARAMS = {"faces", "uv_mask", "vgg_weights"}  # chosen by the server, never a client
+BRUSH_PARAMS = {"patches", "distance", "min_known"}
+
+
+# --- requests ----------------------------------------------------------------------------------
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+Faces = Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=MAX_FACES)]
+
+
+class CreateSession(_Request):
+    mesh: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,199}$")
+
+
+class Fill(_Request):
+    type: Literal["fill"] = "fill"
+    faces: Faces = Field(description="face indices to fill")
+    brush: str | None = Field(None, pattern=NAME, description="a session brush (default: DAG's)")
+    params: dict[str, Any] = Field(default_factory=dict, description="other fill parameters")
+
+
+class Brush(_Request):
+    type: Literal["brush"] = "brush"
+    name: str = Field(pattern=NAME)
+    faces: Faces = Field(description="faces of the view whose texture the brush samples")
+    view: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class Export(_Request):
+    type: Literal["export"] = "export"
+    formats: list[Literal["glb", "usdz"]] = Field(
+        default_factory=lambda: ["glb"], min_length=1, max_length=2
+    )
+
+
+class Undo(_Request):
+    type: Literal["undo"] = "undo"
+
+
+class Redo(_Request):
+    type: Literal["redo"] = "redo"
+
+
+class Cancel(_Request):
+    type: Literal["cancel"] = "cancel"
+    job: str | None = Field(None, pattern=r"^[0-9a-f]{16}$")
+
+
+class Ping(_Request):
+    type: Literal["ping"] = "ping"
+
+
+Message = Annotated[
+    Fill | Brush | Export | Undo | Redo | Cancel | Ping, Field(discriminator="type")
+]
+MESSAGE = TypeAdapter(Message)
+
+
+class RequestError(Exception):
+    """A request the server refuses: HTTP `status`, a message and the field it is about."""
+
+    def __init__(self, status: int, message: str, field: str | None = None):
+        super().__init__(message)
+        self.status, self.message, self.field = status, message, field
+
+    def body(self) -> dict[str, Any]:
+        return {"error": self.message, "field": self.field}
+
+
+def validation_error(exc: ValidationError | Any, drop: tuple[str, ...] = ("body",)) -> RequestError:
+    """The first error of a pydantic validation, naming its field ('faces.3')."""
+    err = exc.errors()[0]
+    loc = [str(x) for x in err.get("loc", ()) if str(x) not in drop]
+    if err.get("type") == "json_invalid":
+        return RequestError(
+            400, f"invalid JSON: {err.get('ctx', {}).get('error', err['msg'])}", None
+        )
+    if isinstance(err.get("input"), bytes):  # a body FastAPI did not decode as JSON
+        return RequestError(
+            400,
+            "the body is not JSON: send a JSON object with 'Content-Type: application/json'",
+            None,
+        )
+    field = ".".join(loc) or None
+    got = repr(err.get("input"))
+    got = got if len(got) <= 60 else got[:57] + "..."
+    what = f"{field}: " if field else ""
+    return RequestError(422, f"{what}{err['msg']} (got {got})", field)
+
+
+# --- the app -----------------------------------------------------------------------------------
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Guard:
+    """ASGI middleware: the token (when one is set) and the body size, before any route runs."""
+
+    def __init__(self, app: Any, token: str | None, max_body: int):
+        self.app, self.token, self.max_body = app, token, max_body
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        if self.token is not None and not self._authorised(scope):
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 4401})
+                return None
+            return await _send_json(
+                send,
+                401,
+                {
+                    "error": "missing or wrong token: send "
+                    "'Authorization: Bearer TOKEN' (printed by "
+                    "gloss serve at start)",
+                    "field": "token",
+                },
+            )
+        if scope["type"] == "http":
+            headers = dict(scope.get("headers") or [])
+            length = headers.get(b"content-length")
+            if length is not None and (not length.isdigit() or int(length) > self.max_body):
+                return await _send_json(
+                    send, 413, {"error": f"request body over {self.max_body} bytes", "field": None}
+                )
+            receive = self._limited(receive, send)
+        return await self.app(scope, receive, send)
+
+    def _authorised(self, scope: dict) -> bool:
+        headers = dict(scope.get("headers") or [])
+        given = headers.get(b"authorization", b"").decode("latin-1")
+        given = given[7:] if given.startswith("Bearer ") else ""
+        if not given and scope["type"] == "websocket":
+            from urllib.parse import parse_qs
+
+            query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+            given = (query.get("token") or [""])[0]
+        return hmac.compare_digest(given.encode(), self.token.encode())
+
+    def _limited(self, receive: Any, send: Any) -> Any:
+        seen = 0
+        max_body = self.max_body
+
+        async def limited() -> dict:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > max_body:
+                    raise BodyTooLarge
+            return message
+
+        return limited
+
+
+class BodyTooLarge(Exception):
+    pass
+
+
+async def _send_json(send: Any, status: int, body: dict) -> None:
+    data = json.dumps(body).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(data)).encode()),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": data})
+
+
+def create_app(
+    store: str | Path,
+    dag: str | Path,
+    base: Base | None = None,
+    *,
+    token: str | None = None,
+    max_body: int = MAX_BODY,
+) -> Any:
+    """The FastAPI app over `store` and the DAG file `dag`; `token` None: no token needed
+    (a loopback bind)."""
+    from pipeline.dag import load_dag
+
+    dag_file = load_dag(dag)
+    if base is None:
+        base = Base(texture="complete" if "complete" in dag_file.instances else None)
+    for what, name in (
+        ("mesh", base.mesh),
+        ("model", base.model),
+        ("brush", base.brush),
+        ("texture", base.texture),
+    ):
+        if name is not None and name not in dag_file.instances:
+            raise LookupError(
+                f"{Path(dag).name} has no instance {name!r} to take the {what} "
+                f"from; name one with --{'mesh-instance' if what == 'mesh' else what}"
+            )
+    subscribers: dict[str, set[asyncio.Queue]] = {}
+    loop: asyncio.AbstractEventLoop | None = None
+
+    def emit(sid: str, event: dict[str, Any]) -> None:
+        if loop is None or loop.is_closed():
+            return
+        for q in list(subscribers.get(sid, ())):
+            loop.call_soon_threadsafe(q.put_nowait, event)
+
+    manager = SessionManager(store, dag, base, emit)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        nonlocal loop
+        loop = asyncio.get_running_loop()
+        yield
+        await asyncio.get_running_loop().run_in_executor(None, manager.close)
+
+    app = FastAPI(
+        title="gloss serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None
+    )
+    app.state.manager = manager
+
+    @app.exception_handler(RequestError)
+    async def _refused(request: Request, exc: RequestError) -> JSONResponse:
+        return JSONResponse(exc.body(), status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        err = validation_error(exc, drop=("body", "path", "query"))
+        return JSONResponse(err.body(), status_code=err.status)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return JSONResponse({"error": str(exc.detail), "field": None}, status_code=exc.status_code)
+
+    @app.exception_handler(BodyTooLarge)
+    async def _too_large(request: Request, exc: BodyTooLarge) -> JSONResponse:
+        return JSONResponse(
+            {"error": f"request body over {max_body} bytes", "field": None}, status_code=413
+        )
+
+    @app.exception_handler(Exception)
+    async def _crashed(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse(
+            {"error": f"internal error: {type(exc).__name__}: {exc}", "field": None},
+            status_code=500,
+        )
+
+    def session_of(sid: str):
+        try:
+            return manager.get(sid)
+        except KeyError:
+            shown = sid if len(sid) <= 40 else sid[:37] + "..."
+            raise RequestError(404, f"no session {shown!r}", "session") from None
+
+    def operation(sid: str, message: BaseModel) -> Job:
+        """Check an operation against the session and queue it."""
+        session = session_of(sid)
+        if isinstance(message, Cancel):
+            raise AssertionError("cancel is not queued")
+        request = message.model_dump(exclude={"type"})
+        if isinstance(message, Fill | Brush):
+            if session.opened and max(message.faces) >= session.faces:
+                i = next(i for i, f in enumerate(message.faces) if f >= session.faces)
+                raise RequestError(
+                    422,
+                    f"faces.{i}: face {message.faces[i]} out of range (the "
+                    f"mesh has {session.faces} faces)",
+                    f"faces.{i}",
+                )
+            request["params"] = (_fill_params if isinstance(message, Fill) else _brush_params)(
+                message.params
+            )
+        return manager.submit(sid, message.type, request)
+
+    @app.get("/api/health")
+    async def health() -> dict:
+        return {"ok": True}
+
+    @app.get("/api/meshes")
+    async def meshes() -> dict:
+        return {"meshes": dag_file.mesh_ids}
+
+    @app.get("/api/sessions")
+    async def sessions() -> dict:
+        return {"sessions": [s.summary() for s in manager.sessions.values()]}
+
+    @app.post("/api/sessions", status_code=201)
+    async def create(body: CreateSession) -> dict:
+        if body.mesh not in dag_file.mesh_ids:
+            raise RequestError(404, f"no mesh {body.mesh!r} in {Path(dag).name}", "mesh")
+        session, job = manager.create(body.mesh)
+        return {"job": job.id, **manager.state(session)}
+
+    @app.get("/api/sessions/{sid}")
+    async def state(sid: str) -> dict:
+        return manager.state(session_of(sid))
+
+    @app.delete("/api/sessions/{sid}")
+    async def delete(sid: str) -> dict:
+        session_of(sid)
+        manager.delete(sid)
+        return {"deleted": sid}
+
+    def _job_reply(job: Job) -> JSONResponse:
+        return JSONResponse({"job": job.id, "kind": job.kind, "state": job.state}, 202)
+
+    @app.post("/api/sessions/{sid}/fill")
+    async def fill(sid: str, body: Fill) -> JSONResponse:
+        return _job_reply(operation(sid, body))
+
+    @app.post("/api/sessions/{sid}/brush")
+    async def brush(sid: str, body: Brush) -> JSONResponse:
+        return _job_reply(operation(sid, body))
+
+    @app.post("/api/sessions/{sid}/export")
+    async def export(sid: str, body: Export | None = None) -> JSONResponse:
+        return _job_reply(operation(sid, body or Export()))
+
+    @app.post("/api/sessions/{sid}/undo")
+    async def undo(sid: str) -> JSONResponse:
+        return _job_reply(operation(sid, Undo()))
+
+    @app.post("/api/sessions/{sid}/redo")
+    async def redo(sid: str) -> JSONResponse:
+        return _job_reply(operation(sid, Redo()))
+
+    @app.post("/api/sessions/{sid}/cancel")
+    async def cancel(sid: str, body: Cancel | None = None) -> dict:
+        session_of(sid)
+        jobs = manager.cancel(sid, body.job if body else None)
+        return {"cancelled": [j.id for j in jobs]}
+
+    @app.get("/api/sessions/{sid}/jobs/{job_id}")
+    async def job(sid: str, job_id: str) -> dict:
+        session_of(sid)
+        found = manager.jobs.get(job_id)
+        if found is None or found.session != sid:
+            raise RequestError(404, f"no job {job_id[:40]!r} in this session", "job")
+        return found.event(state=found.state)
+
+    @app.get("/api/sessions/{sid}/texture.png")
+    async def texture(sid: str) -> FileResponse:
+        record = session_of(sid).texture_record()
+        if record is None:
+            raise RequestError(404, "the session has no texture yet: fill some faces first")
+        return FileResponse(
+            manager.store.output_path(record) / "albedo.png", media_type="image/png"
+        )
+
+    @app.get("/api/sessions/{sid}/exports/{index}/{name}")
+    async def download(sid: str, index: int, name: str) -> FileResponse:
+        session = session_of(sid)
+        if not 0 <= index < len(session.exports):
+            raise RequestError(404, f"no export {index}: run export first", "index")
+        files = session.exports[index]["files"]
+        if not FILE_RE.match(name) or name not in files:
+            raise RequestError(
+                404,
+                f"export {index} has no file {name[:60]!r}; files: {', '.join(sorted(files))}",
+                "name",
+            )
+        path = (manager.store.root / files[name]).resolve()
+        if not path.is_relative_to(manager.store.root.resolve()):
+            raise RequestError(403, "refused: the file is outside the store", "name")
+        return FileResponse(path, filename=name)
+
+    @app.websocket("/api/sessions/{sid}/events")
+    async def events(websocket: WebSocket, sid: str) -> None:
+        await websocket.accept()
+        try:
+            session_of(sid)
+        except RequestError as exc:
+            await websocket.send_json({"type": "error", **exc.body()})
+            await websocket.close(code=4404)
+            return
+        q: asyncio.Queue = asyncio.Queue()
+        subscribers.setdefault(sid, set()).add(q)
+        receiving = asyncio.ensure_future(websocket.receive_text())
+        sending = asyncio.ensure_future(q.get())
+        try:
+            await websocket.send_json({"type": "state", **manager.state(manager.get(sid))})
+            while True:
+                done, _ = await asyncio.wait(
+                    {receiving, sending}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if sending in done:
+                    await websocket.send_json(sending.result())
+                    sending = asyncio.ensure_future(q.get())
+                if receiving in done:
+                    text = receiving.result()
+                    await websocket.send_json(_ws_reply(sid, text))
+                    receiving = asyncio.ensure_future(websocket.receive_text())
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            receiving.cancel()
+            sending.cancel()
+            subscribers.get(sid, set()).discard(q)
+
+    def _ws_reply(sid: str, text: str) -> dict[str, Any]:
+        """The answer to one WebSocket message; never raises."""
+        try:
+            if len(text) > max_body:
+                raise RequestError(413, f"message over {max_body} bytes")
+            try:
+                message = MESSAGE.validate_json(text)
+            except ValidationError as exc:
+                raise validation_error(exc, drop=()) from None
+            if isinstance(message, Ping):
+                return {"type": "pong"}
+            if isinstance(message, Cancel):
+                return {
+                    "type": "cancelling",
+                    "jobs": [j.id for j in manager.cancel(sid, message.job)],
+                }
+            job = operation(sid, message)
+            return {"type": "accepted", "job": job.id, "kind": job.kind}
+        except RequestError as exc:
+            return {"type": "error", "status": exc.status, **exc.body()}
+        except Exception as exc:  # no message may end the connection or the server
+            return {
+                "type": "error",
+                "status": 500,
+                "error": f"{type(exc).__name__}: {exc}",
+                "field": None,
+            }
+
+    return Guard(app, token, max_body)
+
+
+def _fill_params(params: dict[str, Any]) -> dict[str, Any]:
+    """Check client fill parameters against the fill stage's own (FillParams); a path
+    parameter is refused, the server names the files."""
+    from stages.fill import FillParams
+
+    for name in params:
+        if name in FILL_PATH_PARAMS:
+            raise RequestError(
+                422,
+                f"params.{name}: a path parameter cannot be sent; give faces as a list",
+                f"params.{name}",
+            )
+    try:
+        checked = FillParams(**params, faces=Path("faces.txt"))
+    except ValidationError as exc:
+        err = validation_error(exc, drop=())
+        err.field = f"params.{err.field}" if err.field else "params"
+        err.message = f"params.{err.message}" if err.field != "params" else err.message
+        raise err from None
+    return checked.model_dump(mode="json", include=set(params))
+
+
+def _brush_params(params: dict[str, Any]) -> dict[str, Any]:
+    for name in params:
+        if name not in BRUSH_PARAMS:
+            raise RequestError(
+                422,
+                f"params.{name}: not a brush parameter a client may set; "
+                f"choose from {', '.join(sorted(BRUSH_PARAMS))}",
+                f"params.{name}",
+            )
+    from stages.make_brush import MakeBrushParams
+
+    try:
+        checked = MakeBrushParams(**params)
+    except ValidationError as exc:
+        err = validation_error(exc, drop=())
+        err.field = f"params.{err.field}"
+        raise err from None
+    return checked.model_dump(mode="json", include=set(params))

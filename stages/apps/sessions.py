@@ -1,0 +1,667 @@
+"""Sessions of `gloss serve`: a mesh of a DAG, its trained model and brush, and a history of
+texture steps, each a pinned run of the store.
+
+A session's history is a chain of fills: step i is the fill stage wired to the texture of step
+i - 1 (step 0: the DAG's texture, `complete` when it has one, else none). Undo and redo move a
+cursor along the chain; an operation after an undo drops the steps past the cursor. The history
+(run keys and output records) is written atomically to `<store>/sessions/<id>/session.json`, and
+face lists to `<store>/sessions/<id>/faces/<digest>.txt`, so a restarted server finds it again.
+
+Every run (opening the session, a fill, a brush, an export) goes through `pipeline.runner.Runner`
+as `gloss fill` does (`stages.apps.cli`), in a spawned child process per operation: a crash of a
+stage cannot take the server down, and cancelling kills the child (the store publishes a run only
+once it has succeeded, so nothing half-made is left). Operations of one session run one at a time,
+in the order they were asked for; sessions run side by side.
+
+`SessionManager` has no web code: `emit(session_id, event)` is how it tells the server what
+happens (events are JSON-ready dicts, see `Job.event`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import multiprocessing
+import queue
+import re
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from blake3 import blake3
+
+from pipeline.store import Store, atomic_write
+
+SESSION_RE = re.compile(r"^[0-9a-f]{32}$")
+FORMAT = "gloss-serve-session"
+VERSION = 1
+POLL_S = 0.2  # how often a running job's pipe and progress files are read
+PIN_NOTE = "gloss serve session "
+
+
+@dataclass(frozen=True)
+class Base:
+    """The DAG instances a session takes its mesh, model, brush and first texture from (as the
+    flags of `gloss fill` name them); `texture` None: no first texture."""
+
+    mesh: str = "prepare_mesh"
+    model: str = "train"
+    model_mesh: str | None = None
+    brush: str = "make_brush"
+    texture: str | None = None
+
+
+@dataclass
+class Step:
+    """One fill of the history: its fill parameters (JSON, `faces` a path in the session folder),
+    the session brush it used (None: the DAG's), and its run."""
+
+    params: dict[str, Any]
+    brush: str | None
+    key: str
+    outputs: dict[str, dict]  # output name -> store record
+    wiring: dict[str, Any] | None = None  # a brush's inputs (instance specs, see chain_instances)
+
+
+@dataclass
+class Session:
+    id: str
+    dag: str  # absolute path of the DAG file
+    mesh: str
+    base: Base
+    created: float
+    opened: bool = False  # the DAG's runs the session needs are in the store
+    faces: int = 0  # face count of the mesh (known once opened)
+    base_outputs: dict[str, dict] = field(default_factory=dict)  # instance -> output records
+    steps: list[Step] = field(default_factory=list)
+    cursor: int = 0  # steps applied: the current texture is that of steps[cursor - 1]
+    brushes: dict[str, Step] = field(default_factory=dict)  # session brushes by name
+    exports: list[dict] = field(default_factory=list)  # {"cursor", "key", "files"}
+
+    def to_json(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        return {"format": FORMAT, "version": VERSION, **data}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Session:
+        if data.get("format") != FORMAT or data.get("version") != VERSION:
+            raise ValueError(
+                f"not a {FORMAT} v{VERSION} file (format {data.get('format')!r}, "
+                f"version {data.get('version')!r})"
+            )
+        data = {k: v for k, v in data.items() if k not in ("format", "version")}
+        data["base"] = Base(**data["base"])
+        data["steps"] = [Step(**s) for s in data["steps"]]
+        data["brushes"] = {k: Step(**s) for k, s in data["brushes"].items()}
+        return cls(**data)
+
+    def keys(self) -> set[str]:
+        """Run keys the session needs (the store keeps them pinned)."""
+        runs = [*self.steps, *self.brushes.values()]
+        return (
+            {s.key for s in runs}
+            | {e["key"] for e in self.exports}
+            | {r["key"] for r in self.base_outputs.values() if "key" in r}
+        )
+
+    def texture_record(self) -> dict | None:
+        """Store record of the current texture folder (None: no texture yet)."""
+        if self.cursor:
+            return self.steps[self.cursor - 1].outputs["texture"]
+        if self.base.texture is not None:
+            return self.base_outputs.get(self.base.texture, {}).get("texture")
+        return None
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "mesh": self.mesh,
+            "dag": Path(self.dag).name,
+            "opened": self.opened,
+            "faces": self.faces,
+            "cursor": self.cursor,
+            "steps": len(self.steps),
+            "history": [
+                {"key": s.key, "faces": _count_faces(s.params), "brush": s.brush}
+                for s in self.steps
+            ],
+            "brushes": sorted(self.brushes),
+            "can_undo": self.cursor > 0,
+            "can_redo": self.cursor < len(self.steps),
+            "exports": [
+                {"index": i, "cursor": e["cursor"], "files": sorted(e["files"])}
+                for i, e in enumerate(self.exports)
+            ],
+        }
+
+
+def _count_faces(params: dict[str, Any]) -> int:
+    try:
+        return len(Path(params["faces"]).read_text().split())
+    except OSError:
+        return 0
+
+
+# --- the runs, in a child process ------------------------------------------------------------
+def _wire_spec(instance: str, output: str, mesh: str | None = None) -> dict[str, Any]:
+    return {"instance": instance, "output": output, "mesh": mesh}
+
+
+def chain_instances(session: Session, upto: int) -> list[dict[str, Any]]:
+    """Instance specs (JSON) of the session's brushes and of its fills 1..upto, each fill wired
+    to the texture of the one before (the first to the base texture, or to none)."""
+    base = session.base
+    specs = [
+        {
+            "name": f"serve_brush_{name}",
+            "stage": "make_brush",
+            "params": b.params,
+            "wiring": b.wiring or {},
+        }
+        for name, b in session.brushes.items()
+    ]
+    texture = None if base.texture is None else _wire_spec(base.texture, "texture")
+    for i, step in enumerate(session.steps[:upto], start=1):
+        specs.append(fill_spec(session, i, step.params, step.brush, texture))
+        texture = _wire_spec(f"serve_fill_{i}", "texture")
+    return specs
+
+
+def fill_spec(
+    session: Session, index: int, params: dict[str, Any], brush: str | None, texture: dict | None
+) -> dict[str, Any]:
+    base = session.base
+    return {
+        "name": f"serve_fill_{index}",
+        "stage": "fill",
+        "params": params,
+        "wiring": {
+            "mesh": _wire_spec(base.mesh, "mesh"),
+            "model": _wire_spec(base.model, "model", base.model_mesh),
+            "brush": _wire_spec(base.brush, "brush")
+            if brush is None
+            else _wire_spec(f"serve_brush_{brush}", "brush"),
+            "texture": texture,
+        },
+    }
+
+
+def run_job(job: dict[str, Any], conn: Any) -> None:
+    """Child process: run `job["targets"]` of the DAG plus `job["instances"]` for one mesh as
+    pinned runs; send ("keys", {node: key}) of the runs that will compute, then ("done",
+    {instance: {"key", "outputs"}}) or ("error", message)."""
+    try:
+        conn.send(("done", _run(job, conn)))
+    except BaseException as exc:  # reported to the server; the child ends either way
+        message = (
+            str(exc)
+            if isinstance(exc, LookupError | ValueError)
+            else (f"{type(exc).__name__}: {exc}")
+        )
+        with contextlib.suppress(OSError):
+            conn.send(("error", message))
+    finally:
+        conn.close()
+
+
+def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
+    from pipeline.dag import Instance, Wire, load_dag, load_stage
+    from pipeline.executors import InlineExecutor
+    from pipeline.runner import Runner
+
+    dag = load_dag(job["dag"])
+    mesh = job["mesh"]
+    instances = dict(dag.instances)
+    for spec in job["instances"]:
+        wiring = {
+            name: None if w is None else Wire(w["instance"], w["output"], w.get("mesh"))
+            for name, w in spec["wiring"].items()
+        }
+        for name, w in wiring.items():
+            if w is not None and w.instance not in instances:
+                raise LookupError(
+                    f"{Path(job['dag']).name} has no instance {w.instance!r} to "
+                    f"take the {name} from"
+                )
+        instances[spec["name"]] = Instance(
+            spec["name"], load_stage("stages", spec["stage"]), spec["params"], wiring, meshes=[mesh]
+        )
+    dag = dataclasses.replace(dag, name=job["dag_name"], instances=instances, _params_cache={})
+    runner = Runner(
+        dag,
+        Store(job["store"]),
+        InlineExecutor(),
+        targets=job["targets"],
+        meshes=[mesh],
+        pinned=True,
+    )
+    by_id = runner.plan.by_id()
+    will_run = {
+        s.node.id: s.node.key for s in runner.status() if s.state == "will-run" and s.node.key
+    }
+    conn.send(("keys", will_run))
+    summary = runner.run()
+    if not summary.ok:
+        failed = summary.failures[0] if summary.failures else None
+        if failed is None:
+            raise RuntimeError("the run did not finish (an upstream run was skipped)")
+        raise RuntimeError(f"{failed.id} failed: {failed.error} (log: {failed.log})")
+    result = {}
+    for target in job["targets"]:
+        node = by_id[f"{target}@{mesh}"]
+        result[target] = {"key": node.key, "outputs": node.outputs}
+    return result
+
+
+# --- jobs and the manager ----------------------------------------------------------------------
+class Cancelled(Exception):
+    pass
+
+
+@dataclass
+class Job:
+    """One operation a client asked for: `kind` open | fill | brush | export | undo | redo."""
+
+    id: str
+    session: str
+    kind: str
+    request: dict[str, Any]
+    state: str = "queued"  # queued | running | done | failed | cancelled
+    error: str | None = None
+    result: dict[str, Any] | None = None
+    cancel: threading.Event = field(default_factory=threading.Event, repr=False)
+
+    def event(self, **extra: Any) -> dict[str, Any]:
+        return {
+            "type": self.state,
+            "job": self.id,
+            "kind": self.kind,
+            "session": self.session,
+            **({"error": self.error} if self.error else {}),
+            **({"result": self.result} if self.result else {}),
+            **extra,
+        }
+
+
+class SessionManager:
+    """The sessions of one store: their histories, their job queues and worker threads."""
+
+    def __init__(
+        self,
+        store: Store | Path | str,
+        dag_path: Path | str,
+        base: Base,
+        emit: Callable[[str, dict[str, Any]], None] | None = None,
+    ):
+        self.store = store if isinstance(store, Store) else Store(store)
+        self.dag_path = str(Path(dag_path).resolve())
+        self.base = base
+        self.emit = emit or (lambda sid, event: None)
+        self.root = self.store.root / "sessions"
+        self.sessions: dict[str, Session] = {}
+        self.jobs: dict[str, Job] = {}
+        self._queues: dict[str, queue.Queue[Job | None]] = {}
+        self._threads: dict[str, threading.Thread] = {}
+        self._lock = threading.RLock()
+        self._closing = False
+        self._load()
+
+    # persistence
+    def _load(self) -> None:
+        for path in sorted(self.root.glob("*/session.json")):
+            try:
+                session = Session.from_json(json.loads(path.read_text()))
+            except (OSError, ValueError, TypeError, KeyError):
+                continue  # a file of another version or hand-edited: left alone
+            if session.id == path.parent.name and session.dag == self.dag_path:
+                self.sessions[session.id] = session
+
+    def save(self, session: Session) -> None:
+        atomic_write(
+            self.root / session.id / "session.json",
+            json.dumps(session.to_json(), indent=1, sort_keys=True),
+        )
+
+    def get(self, sid: str) -> Session:
+        """The session `sid`; KeyError when there is none (a malformed id included)."""
+        if not SESSION_RE.match(sid) or sid not in self.sessions:
+            raise KeyError(sid)
+        return self.sessions[sid]
+
+    def create(self, mesh: str) -> tuple[Session, Job]:
+        session = Session(uuid.uuid4().hex, self.dag_path, mesh, self.base, time.time())
+        with self._lock:
+            self.sessions[session.id] = session
+            self.save(session)
+        return session, self.submit(session.id, "open", {})
+
+    def delete(self, sid: str) -> None:
+        session = self.get(sid)
+        for job in list(self.jobs.values()):
+            if job.session == sid:
+                self.cancel(sid, job.id)
+        with self._lock:
+            del self.sessions[sid]
+            (self.root / sid / "session.json").unlink(missing_ok=True)
+        self._release(session.keys())
+
+    def write_faces(self, session: Session, faces: list[int]) -> Path:
+        """The face list as a content-named file of the session folder (the fill's `faces`)."""
+        text = " ".join(str(f) for f in faces) + "\n"
+        path = self.root / session.id / "faces" / f"{blake3(text.encode()).hexdigest()[:32]}.txt"
+        if not path.exists():
+            atomic_write(path, text)
+        return path
+
+    # pins
+    def _pin(self, session: Session, keys: set[str]) -> None:
+        pins = self.store.pins()
+        for key in keys - set(pins):
+            self.store.set_pin(key, PIN_NOTE + session.id)
+
+    def _release(self, keys: set[str]) -> None:
+        """Unpin the keys no session needs any more (only pins this server set)."""
+        with self._lock:
+            needed = set().union(*(s.keys() for s in self.sessions.values()))
+        pins = self.store.pins()
+        for key in keys - needed:
+            if pins.get(key, "").startswith(PIN_NOTE):
+                self.store.set_pin(key, None)
+
+    # jobs
+    def submit(self, sid: str, kind: str, request: dict[str, Any]) -> Job:
+        """Queue an operation of session `sid`; it runs after the ones asked for before it."""
+        self.get(sid)
+        job = Job(uuid.uuid4().hex[:16], sid, kind, request)
+        with self._lock:
+            self.jobs[job.id] = job
+            if sid not in self._queues:
+                self._queues[sid] = queue.Queue()
+                thread = threading.Thread(
+                    target=self._work, args=(sid,), daemon=True, name=f"session-{sid[:8]}"
+                )
+                self._threads[sid] = thread
+                thread.start()
+            self._queues[sid].put(job)
+        self.emit(sid, job.event(position=self._queues[sid].qsize()))
+        return job
+
+    def cancel(self, sid: str, job_id: str | None = None) -> list[Job]:
+        """Cancel job `job_id` of the session, or the running and all queued ones."""
+        jobs = [
+            j
+            for j in self.jobs.values()
+            if j.session == sid
+            and j.state in ("queued", "running")
+            and (job_id is None or j.id == job_id)
+        ]
+        for job in jobs:
+            job.cancel.set()
+        return jobs
+
+    def busy(self, sid: str) -> list[Job]:
+        return [
+            j for j in self.jobs.values() if j.session == sid and j.state in ("queued", "running")
+        ]
+
+    def close(self) -> None:
+        """Cancel every job and stop the worker threads (the histories are already saved)."""
+        self._closing = True
+        for sid in list(self._queues):
+            self.cancel(sid)
+            self._queues[sid].put(None)
+        for thread in self._threads.values():
+            thread.join(timeout=10)
+
+    def _work(self, sid: str) -> None:
+        jobs = self._queues[sid]
+        while True:
+            job = jobs.get()
+            if job is None:
+                return
+            if job.cancel.is_set():
+                job.state = "cancelled"
+                self.emit(sid, job.event())
+                continue
+            job.state = "running"
+            self.emit(sid, job.event())
+            try:
+                job.result = self._do(job)
+                job.state = "done"
+            except Cancelled:
+                job.state = "cancelled"
+            except Exception as exc:  # a failed operation is reported; the server stays up
+                job.state, job.error = "failed", str(exc) or type(exc).__name__
+            self.emit(sid, job.event())
+
+    def _do(self, job: Job) -> dict[str, Any]:
+        session = self.sessions.get(job.session)
+        if session is None:
+            raise LookupError("the session was deleted")
+        if job.kind != "open" and not session.opened:
+            self._open(session, job)
+        return getattr(self, f"_{job.kind}")(session, job)
+
+    def _open(self, session: Session, job: Job) -> dict[str, Any]:
+        if session.opened:
+            return self.state(session)
+        from stages.io.mesh_artifact import load_prepared
+
+        base = session.base
+        targets = [base.mesh, base.model, base.brush] + ([base.texture] if base.texture else [])
+        done = self._run(session, job, targets, [])
+        for name, run in done.items():
+            session.base_outputs[name] = {**run["outputs"], "key": run["key"]}
+        mesh = self.store.output_path(session.base_outputs[base.mesh]["mesh"])
+        session.faces = len(load_prepared(mesh).mesh.faces)
+        session.opened = True
+        self._commit(session, set())
+        return self.state(session)
+
+    def _fill(self, session: Session, job: Job) -> dict[str, Any]:
+        request = job.request
+        if request.get("brush") is not None and request["brush"] not in session.brushes:
+            raise LookupError(
+                f"no brush {request['brush']!r} in this session; brushes: "
+                f"{', '.join(sorted(session.brushes)) or 'none yet'}"
+            )
+        params = {
+            **request.get("params", {}),
+            "faces": str(self.write_faces(session, request["faces"])),
+        }
+        upto = session.cursor
+        specs = chain_instances(session, upto)
+        texture = (
+            _wire_spec(f"serve_fill_{upto}", "texture")
+            if upto
+            else None
+            if session.base.texture is None
+            else _wire_spec(session.base.texture, "texture")
+        )
+        new = fill_spec(session, upto + 1, params, request.get("brush"), texture)
+        run = self._run(session, job, [new["name"]], [*specs, new])[new["name"]]
+        dropped = {s.key for s in session.steps[upto:]}
+        session.steps = [
+            *session.steps[:upto],
+            Step(params, request.get("brush"), run["key"], run["outputs"]),
+        ]
+        session.cursor = upto + 1
+        self._commit(session, dropped)
+        return {"key": run["key"], **self.state(session)}
+
+    def _brush(self, session: Session, job: Job) -> dict[str, Any]:
+        """A brush from the faces of a view (make_brush's source 'view' with `faces`), wired as
+        the DAG's brush instance is."""
+        from pipeline.dag import load_dag
+
+        request = job.request
+        dag = load_dag(self.dag_path)
+        brush = dag.instances[session.base.brush]
+        wiring = {}
+        for name, w in brush.wiring.items():
+            if name not in ("partial_textures", "cameras", "mesh") or w is None:
+                continue
+            if not hasattr(w, "instance"):
+                continue
+            wiring[name] = _wire_spec(w.instance, w.output, w.mesh)
+        if "partial_textures" not in wiring or "cameras" not in wiring:
+            raise LookupError(
+                f"the DAG's brush instance {session.base.brush!r} has no views "
+                "wired (partial_textures and cameras): a brush from a region of a "
+                "view needs a DAG with backproject and sample_cameras"
+            )
+        params = {
+            **dag.instances[session.base.brush].params,
+            **request.get("params", {}),
+            "source": "view",
+            "faces": str(self.write_faces(session, request["faces"])),
+        }
+        params.pop("material", None)
+        if request.get("view") is not None:
+            params["view"] = request["view"]
+        name = request["name"]
+        spec = {
+            "name": f"serve_brush_{name}",
+            "stage": "make_brush",
+            "params": params,
+            "wiring": wiring,
+        }
+        run = self._run(session, job, [spec["name"]], [spec])[spec["name"]]
+        old = session.brushes.get(name)
+        session.brushes[name] = Step(params, None, run["key"], run["outputs"], wiring)
+        self._commit(session, {old.key} if old else set())
+        return {"brush": name, "key": run["key"], **self.state(session)}
+
+    def _export(self, session: Session, job: Job) -> dict[str, Any]:
+        formats = list(job.request.get("formats", ["glb"]))
+        specs = chain_instances(session, session.cursor)
+        texture = (
+            _wire_spec(f"serve_fill_{session.cursor}", "texture")
+            if session.cursor
+            else None
+            if session.base.texture is None
+            else _wire_spec(session.base.texture, "texture")
+        )
+        spec = {
+            "name": "serve_export",
+            "stage": "export",
+            "params": {"formats": formats, "turntable_frames": 1, "name": session.mesh},
+            "wiring": {"mesh": _wire_spec(session.base.mesh, "mesh"), "texture": texture},
+        }
+        run = self._run(session, job, ["serve_export"], [*specs, spec])["serve_export"]
+        folder = self.store.output_path(run["outputs"]["asset"])
+        files = {
+            p.name: str(p.relative_to(self.store.root))
+            for p in sorted(folder.iterdir())
+            if p.is_file() and p.suffix in (".glb", ".usdz", ".usdc", ".obj", ".mtl")
+        }
+        session.exports.append({"cursor": session.cursor, "key": run["key"], "files": files})
+        self._commit(session, set())
+        return {"export": len(session.exports) - 1, "files": sorted(files), **self.state(session)}
+
+    def _undo(self, session: Session, job: Job) -> dict[str, Any]:
+        if session.cursor == 0:
+            raise ValueError("nothing to undo")
+        session.cursor -= 1
+        self._commit(session, set())
+        return self.state(session)
+
+    def _redo(self, session: Session, job: Job) -> dict[str, Any]:
+        if session.cursor >= len(session.steps):
+            raise ValueError("nothing to redo")
+        session.cursor += 1
+        self._commit(session, set())
+        return self.state(session)
+
+    def _commit(self, session: Session, dropped: set[str]) -> None:
+        """Pin the session's runs, save its history atomically, unpin what it dropped."""
+        self._pin(session, session.keys())
+        with self._lock:
+            if session.id in self.sessions:
+                self.save(session)
+        self._release(dropped)
+
+    def state(self, session: Session) -> dict[str, Any]:
+        return {
+            "session": session.summary(),
+            "queue": [
+                {"job": j.id, "kind": j.kind, "state": j.state} for j in self.busy(session.id)
+            ],
+        }
+
+    def _run(
+        self, session: Session, job: Job, targets: list[str], instances: list[dict[str, Any]]
+    ) -> dict[str, Any]:
+        """Run the targets in a child process, forwarding its progress; Cancelled when the job
+        is cancelled (the child is killed)."""
+        spec = {
+            "dag": self.dag_path,
+            "dag_name": f"{Path(self.dag_path).stem}-serve-{session.id[:8]}",
+            "store": str(self.store.root),
+            "mesh": session.mesh,
+            "targets": targets,
+            "instances": instances,
+        }
+        context = multiprocessing.get_context("spawn")
+        receive, send = context.Pipe(duplex=False)
+        child = context.Process(
+            target=run_job, args=(spec, send), daemon=True, name=f"gloss-serve-{job.id}"
+        )
+        child.start()
+        send.close()
+        keys: dict[str, str] = {}
+        seen: dict[str, str] = {}
+        try:
+            while True:
+                if job.cancel.is_set():
+                    raise Cancelled
+                message = None
+                try:
+                    if receive.poll(POLL_S):
+                        message = receive.recv()
+                except (EOFError, OSError):
+                    child.join(timeout=5)
+                    raise RuntimeError(
+                        f"the run's process ended (exit code {child.exitcode}) without a result"
+                    ) from None
+                if message is not None:
+                    kind, payload = message
+                    if kind == "keys":
+                        keys = payload
+                        self.emit(session.id, job.event(type="runs", runs=keys))
+                    elif kind == "done":
+                        return payload
+                    else:
+                        raise RuntimeError(payload)
+                for node, key in keys.items():
+                    try:
+                        text = self.store.progress_path(key).read_text()
+                    except OSError:
+                        continue
+                    if seen.get(node) != text:
+                        seen[node] = text
+                        try:
+                            progress = json.loads(text)
+                        except ValueError:
+                            continue
+                        self.emit(
+                            session.id,
+                            job.event(
+                                type="progress",
+                                run=node,
+                                **{k: progress.get(k) for k in ("desc", "done", "total", "left")},
+                            ),
+                        )
+        finally:
+            if child.is_alive():
+                child.terminate()
+                child.join(timeout=5)
+                if child.is_alive():
+                    child.kill()
+                    child.join()
+            receive.close()

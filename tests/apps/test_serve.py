@@ -1,0 +1,367 @@
+"""`gloss serve`: sessions over a tiny DAG (the `gloss fill` test's), through FastAPI's TestClient
+and through the real server (uvicorn in a subprocess) for the token.
+
+The fills are real runs of the fill stage with a tiny random model: what is checked is where
+the texture changes, not what it looks like."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+fastapi = pytest.importorskip("fastapi", reason="the serve extra is not installed")
+
+from fastapi.testclient import TestClient  # noqa: E402
+
+from stages.apps.coverage import texel_map  # noqa: E402
+from stages.apps.fill import selection_from_faces  # noqa: E402
+from stages.apps.serve import create_app  # noqa: E402
+from stages.io.mesh_artifact import load_prepared  # noqa: E402
+
+DAG = """
+name: fills
+seed: 3
+stages_package: tests.apps.stages
+meshes:
+  - id: ball
+    generate: {size: 48}
+stages:
+  prepare_mesh: {}
+  train: {}
+  make_brush: {params: {source: mesh, patches: 4, resolution: 16}}
+"""
+
+# A fast fill: few sampler steps and cameras, no blending margin (so that exactly the selection
+# may change), a one-frame before/after clip.
+FAST = {
+    "steps": 2,
+    "sync_steps": 1,
+    "renoise_steps": 2,
+    "camera_density": 1.0,
+    "batch_targets": 16,
+    "blend_margin": 0,
+    "turntable_frames": 1,
+}
+FACES_A = list(range(0, 24))
+FACES_B = list(range(600, 624))
+JSON = {"content-type": "application/json"}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """(folder with dag.yaml, store path), and a slot table of its own (the runs do not wait for
+    other gloss processes of the machine)."""
+    folder = tmp_path_factory.mktemp("serve")
+    (folder / "dag.yaml").write_text(DAG)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GLOSS_SLOT_DIR", str(folder / "slots"))
+        yield folder, folder / "store"
+
+
+def _wait(client, sid, job, timeout=120.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        state = client.get(f"/api/sessions/{sid}/jobs/{job}").json()
+        if state["state"] not in ("queued", "running"):
+            return state
+        time.sleep(0.1)
+    raise AssertionError(f"job {job} still running after {timeout} s")
+
+
+def _texture(client, sid) -> bytes:
+    reply = client.get(f"/api/sessions/{sid}/texture.png")
+    assert reply.status_code == 200, reply.text
+    return reply.content
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)))
+
+
+def _events_until(ws, done_job, kinds=("done", "failed", "cancelled")):
+    events = []
+    while True:
+        event = ws.receive_json()
+        events.append(event)
+        if event.get("job") == done_job and event["type"] in kinds:
+            return events
+
+
+@pytest.fixture(scope="module")
+def session(served):
+    """A session of the ball with one fill (faces A) done: (sid, texture after A)."""
+    folder, store = served
+    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+        reply = client.post("/api/sessions", json={"mesh": "ball"})
+        assert reply.status_code == 201, reply.text
+        sid = reply.json()["session"]["id"]
+        reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": FACES_A, "params": FAST})
+        assert reply.status_code == 202, reply.text
+        job = _wait(client, sid, reply.json()["job"])
+        assert job["state"] == "done", job
+        yield sid, _texture(client, sid)
+
+
+def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
+    folder, store = served
+    sid, after_a = session
+    app = create_app(store, folder / "dag.yaml")
+    with (
+        TestClient(app) as client,
+        client.websocket_connect(f"/api/sessions/{sid}/events") as ws,
+        client.websocket_connect(f"/api/sessions/{sid}/events") as watcher,
+    ):
+        assert ws.receive_json()["type"] == "state" and watcher.receive_json()["type"] == "state"
+        # fill B and an undo, sent at once: the undo waits for the fill
+        ws.send_text(json.dumps({"type": "fill", "faces": FACES_B, "params": FAST}))
+        fill = ws.receive_json()
+        assert fill["type"] == "accepted", fill
+        ws.send_text(json.dumps({"type": "undo"}))
+        events = _events_until(ws, fill["job"])
+        undo = next(e for e in events if e["type"] == "accepted")
+        kinds = [(e["type"], e.get("job")) for e in events]
+        assert ("running", fill["job"]) in kinds and ("progress", fill["job"]) in kinds
+        assert ("running", undo["job"]) not in kinds  # queued behind the fill
+        seen = _events_until(watcher, fill["job"])  # a second client sees the same events
+        assert next(e for e in seen if e.get("type") == "done")["job"] == fill["job"]
+        assert _wait(client, sid, undo["job"])["state"] == "done"
+        # undo restores the texture after A byte for byte; redo gives B back
+        assert _texture(client, sid) == after_a
+        redo = client.post(f"/api/sessions/{sid}/redo").json()["job"]
+        assert _wait(client, sid, redo)["state"] == "done"
+        after_b = _texture(client, sid)
+
+        # B changed texels of its own faces and nothing else
+        manager = app.app.state.manager
+        prepared = load_prepared(
+            manager.store.output_path(manager.get(sid).base_outputs["prepare_mesh"]["mesh"])
+        )
+        a, b = _pixels(after_a), _pixels(after_b)
+        selection = selection_from_faces(texel_map(prepared.mesh, a.shape[0]), np.array(FACES_B))
+        changed = np.any(a != b, axis=-1)
+        assert changed.any() and changed[selection].mean() > 0.5
+        assert not changed[~selection].any(), f"{changed[~selection].sum()} texels outside"
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert state["cursor"] == 2 and state["steps"] == 2 and state["can_undo"]
+
+
+def test_a_restarted_server_keeps_the_history(served, session):
+    folder, store = served
+    sid, _ = session
+    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+        before = client.get(f"/api/sessions/{sid}").json()["session"]
+        texture = _texture(client, sid)
+    with TestClient(create_app(store, folder / "dag.yaml")) as client:  # a new server
+        listed = {s["id"]: s for s in client.get("/api/sessions").json()["sessions"]}
+        assert listed[sid] == before and _texture(client, sid) == texture
+        pins = json.loads((store / "pins.json").read_text())
+        assert all(step["key"] in pins for step in before["history"])
+        if before["cursor"]:
+            job = client.post(f"/api/sessions/{sid}/undo").json()["job"]
+            assert _wait(client, sid, job)["state"] == "done"
+            assert client.get(f"/api/sessions/{sid}").json()["session"]["cursor"] == (
+                before["cursor"] - 1
+            )
+            job = client.post(f"/api/sessions/{sid}/redo").json()["job"]
+            assert _wait(client, sid, job)["state"] == "done"
+            assert _texture(client, sid) == texture
+
+
+def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
+    folder, store = served
+    sid, _ = session
+    with (
+        TestClient(create_app(store, folder / "dag.yaml")) as client,
+        client.websocket_connect(f"/api/sessions/{sid}/events") as ws,
+    ):
+        before = ws.receive_json()["session"]
+        ws.send_text(json.dumps({"type": "fill", "faces": [700, 701], "params": FAST}))
+        job = ws.receive_json()["job"]
+        while (event := ws.receive_json())["type"] != "runs":  # the run is keyed and starts
+            assert event["type"] in ("queued", "running"), event
+        (key,) = event["runs"].values()
+        ws.send_text(json.dumps({"type": "cancel", "job": job}))
+        events = _events_until(ws, job)
+        assert events[-1]["type"] == "cancelled", events
+        after = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert after["history"] == before["history"] and after["cursor"] == before["cursor"]
+        assert not (store / "runs" / key[:2] / f"{key}.json").exists()  # nothing published
+        assert client.get("/api/health").json() == {"ok": True}
+
+
+def test_export_gives_a_glb_download(served, session):
+    folder, store = served
+    sid, _ = session
+    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+        reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]})
+        assert reply.status_code == 202, reply.text
+        job = _wait(client, sid, reply.json()["job"])
+        assert job["state"] == "done", job
+        export = job["result"]["export"]
+        assert job["result"]["files"] == ["ball.glb"]
+        glb = client.get(f"/api/sessions/{sid}/exports/{export}/ball.glb")
+        assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+        for name in ("..%2Fsession.json", "..", ".glb", "export.json", "ball.glb%00"):
+            reply = client.get(f"/api/sessions/{sid}/exports/{export}/{name}")
+            assert reply.status_code == 404, (name, reply.text)
+            assert reply.json()["error"], name
+
+
+def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
+    folder, store = served
+    sid, _ = session
+    app = create_app(store, folder / "dag.yaml", max_body=4096)
+    bad = [
+        ("post", "/api/sessions", {"content": b"{not json", "headers": JSON}, 400, None),
+        ("post", "/api/sessions", {"content": b"mesh=ball"}, 400, None),
+        ("post", "/api/sessions", {"json": [1, 2]}, 422, None),
+        ("post", "/api/sessions", {"json": {"mesh": 3}}, 422, "mesh"),
+        ("post", "/api/sessions", {"json": {"mesh": "nope"}}, 404, "mesh"),
+        ("post", "/api/sessions", {"json": {"mesh": "ball", "x": 1}}, 422, "x"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": "all"}}, 422, "faces"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": [1, -2]}}, 422, "faces.1"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": []}}, 422, "faces"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": [0, 99999]}}, 422, "faces.1"),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"blend_margin": -1}}},
+            422,
+            "params.blend_margin",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"uv_mask": "/etc/passwd"}}},
+            422,
+            "params.uv_mask",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"nope": 1}}},
+            422,
+            "params.nope",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "brush": "../x"}},
+            422,
+            "brush",
+        ),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": list(range(5000))}}, 413, None),
+        (
+            "post",
+            "/api/sessions/0123456789abcdef0123456789abcdef/fill",
+            {"json": {"faces": [0]}},
+            404,
+            "session",
+        ),
+        ("get", "/api/sessions/..%2F..%2Fpins.json", {}, 404, None),
+        ("get", "/api/sessions/..", {}, 404, None),
+        ("get", "/api/sessions/%2e%2e", {}, 404, "session"),
+        ("get", "/api/sessions/" + "a" * 5000, {}, 404, "session"),
+        ("get", f"/api/sessions/{sid}/exports/99/ball.glb", {}, 404, "index"),
+        ("get", f"/api/sessions/{sid}/exports/x/ball.glb", {}, 422, "index"),
+        ("post", f"/api/sessions/{sid}/export", {"json": {"formats": ["exe"]}}, 422, "formats.0"),
+        ("post", f"/api/sessions/{sid}/cancel", {"json": {"job": 5}}, 422, "job"),
+    ]
+    with TestClient(app) as client:
+        for method, url, kwargs, status, field in bad:
+            reply = getattr(client, method)(url, **kwargs)
+            assert reply.status_code == status, (url, kwargs, reply.text)
+            body = reply.json()
+            assert body["error"] and body["field"] == field, (url, body)
+        with client.websocket_connect(f"/api/sessions/{sid}/events") as ws:
+            assert ws.receive_json()["type"] == "state"
+            for text, field in [
+                ("{oops", None),
+                ("[1, 2]", None),
+                (json.dumps({"type": "explode"}), None),
+                (json.dumps({"type": "fill"}), "fill.faces"),
+                (json.dumps({"type": "fill", "faces": ["a"]}), "fill.faces.0"),
+                (json.dumps({"type": "cancel", "job": "../../x"}), "cancel.job"),
+                ("x" * 5000, None),
+            ]:
+                ws.send_text(text)
+                reply = ws.receive_json()
+                assert reply["type"] == "error" and reply["error"], (text, reply)
+                assert reply["field"] == field, (text, reply)
+            ws.send_text(json.dumps({"type": "ping"}))
+            assert ws.receive_json() == {"type": "pong"}
+        assert client.get("/api/health").json() == {"ok": True}
+    with TestClient(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
+        assert client.get("/api/health").status_code == 401
+        assert (
+            client.get("/api/health", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        )
+        assert client.get("/api/health", headers={"Authorization": "Bearer s3cret"}).json() == {
+            "ok": True
+        }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
+    import httpx
+
+    folder, store = served
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "serve",
+            "--dag",
+            str(folder / "dag.yaml"),
+            "--store",
+            str(store),
+            "--host",
+            "0.0.0.0",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    try:
+        line = server.stdout.readline()
+        assert "not a loopback address" in line, line
+        token = server.stdout.readline().split("Bearer ", 1)[1].strip()
+        url = f"http://127.0.0.1:{port}/api/health"
+        end = time.monotonic() + 30
+        while True:
+            try:
+                reply = httpx.get(url, timeout=2)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < end and server.poll() is None, "server did not start"
+                time.sleep(0.2)
+        assert reply.status_code == 401 and reply.json()["field"] == "token"
+        ok = httpx.get(url, headers={"Authorization": f"Bearer {token}"}, timeout=2)
+        assert ok.json() == {"ok": True}
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
