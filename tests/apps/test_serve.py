@@ -22,10 +22,13 @@ fastapi = pytest.importorskip("fastapi", reason="the serve extra is not installe
 
 from fastapi.testclient import TestClient  # noqa: E402
 
+from stages.apps.brush import load_brush  # noqa: E402
 from stages.apps.coverage import texel_map  # noqa: E402
 from stages.apps.fill import selection_from_faces  # noqa: E402
 from stages.apps.serve import create_app  # noqa: E402
+from stages.geometry.raycast import RayCaster  # noqa: E402
 from stages.io.mesh_artifact import load_prepared  # noqa: E402
+from tests.apps.scenes import one_view, true_texture  # noqa: E402
 
 DAG = """
 name: fills
@@ -37,7 +40,8 @@ meshes:
 stages:
   prepare_mesh: {}
   train: {}
-  make_brush: {params: {source: mesh, patches: 4, resolution: 16}}
+  views: {}
+  make_brush: {params: {source: view, patches: 4, resolution: 16, min_known: 0.5}}
 """
 
 # A fast fill: few sampler steps and cameras, no blending margin (so that exactly the selection
@@ -99,24 +103,58 @@ def _events_until(ws, done_job, kinds=("done", "failed", "cancelled")):
             return events
 
 
+def _prepared_mesh(app, sid):
+    manager = app.app.state.manager
+    record = manager.get(sid).base_outputs["prepare_mesh"]["mesh"]
+    return load_prepared(manager.store.output_path(record)).mesh
+
+
 @pytest.fixture(scope="module")
 def session(served):
-    """A session of the ball with one fill (faces A) done: (sid, texture after A)."""
+    """A session of the ball with a brush from a region of the view and one fill (faces A) with
+    it: (sid, texture after A, the region's faces)."""
     folder, store = served
-    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+    app = create_app(store, folder / "dag.yaml")
+    with TestClient(app) as client:
         reply = client.post("/api/sessions", json={"mesh": "ball"})
         assert reply.status_code == 201, reply.text
         sid = reply.json()["session"]["id"]
-        reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": FACES_A, "params": FAST})
-        assert reply.status_code == 202, reply.text
+        assert _wait(client, sid, reply.json()["job"])["state"] == "done"
+        mesh = _prepared_mesh(app, sid)
+        weights = one_view(mesh, RayCaster(mesh), true_texture(48)).face_weights
+        region = [int(f) for f in np.argsort(weights)[::-1][:40]]
+        brush = client.post(f"/api/sessions/{sid}/brush", json={"name": "region", "faces": region})
+        assert brush.status_code == 202, brush.text
+        fill = client.post(
+            f"/api/sessions/{sid}/fill", json={"faces": FACES_A, "brush": "region", "params": FAST}
+        )
+        assert fill.status_code == 202, fill.text
+        for reply in (brush, fill):
+            job = _wait(client, sid, reply.json()["job"])
+            assert job["state"] == "done", job
+        yield sid, _texture(client, sid), region
+
+
+def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(served, session):
+    folder, store = served
+    sid, _, region = session
+    app = create_app(store, folder / "dag.yaml")
+    with TestClient(app) as client:
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert state["brushes"] == ["region"] and state["history"][0]["brush"] == "region"
+        session = app.app.state.manager.get(sid)
+        brush = load_brush(
+            app.app.state.manager.store.output_path(session.brushes["region"].outputs["brush"])
+        )
+        assert brush.source == "view" and brush.info["faces"] == len(region)
+        reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": [0], "brush": "nope"})
         job = _wait(client, sid, reply.json()["job"])
-        assert job["state"] == "done", job
-        yield sid, _texture(client, sid)
+        assert job["state"] == "failed" and "no brush 'nope'" in job["error"]
 
 
 def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
     folder, store = served
-    sid, after_a = session
+    sid, after_a, _ = session
     app = create_app(store, folder / "dag.yaml")
     with (
         TestClient(app) as client,
@@ -144,12 +182,9 @@ def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
         after_b = _texture(client, sid)
 
         # B changed texels of its own faces and nothing else
-        manager = app.app.state.manager
-        prepared = load_prepared(
-            manager.store.output_path(manager.get(sid).base_outputs["prepare_mesh"]["mesh"])
-        )
         a, b = _pixels(after_a), _pixels(after_b)
-        selection = selection_from_faces(texel_map(prepared.mesh, a.shape[0]), np.array(FACES_B))
+        mesh = _prepared_mesh(app, sid)
+        selection = selection_from_faces(texel_map(mesh, a.shape[0]), np.array(FACES_B))
         changed = np.any(a != b, axis=-1)
         assert changed.any() and changed[selection].mean() > 0.5
         assert not changed[~selection].any(), f"{changed[~selection].sum()} texels outside"
@@ -159,7 +194,7 @@ def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
 
 def test_a_restarted_server_keeps_the_history(served, session):
     folder, store = served
-    sid, _ = session
+    sid, _, _ = session
     with TestClient(create_app(store, folder / "dag.yaml")) as client:
         before = client.get(f"/api/sessions/{sid}").json()["session"]
         texture = _texture(client, sid)
@@ -181,7 +216,7 @@ def test_a_restarted_server_keeps_the_history(served, session):
 
 def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
     folder, store = served
-    sid, _ = session
+    sid, _, _ = session
     with (
         TestClient(create_app(store, folder / "dag.yaml")) as client,
         client.websocket_connect(f"/api/sessions/{sid}/events") as ws,
@@ -203,7 +238,7 @@ def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
 
 def test_export_gives_a_glb_download(served, session):
     folder, store = served
-    sid, _ = session
+    sid, _, _ = session
     with TestClient(create_app(store, folder / "dag.yaml")) as client:
         reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]})
         assert reply.status_code == 202, reply.text
@@ -221,7 +256,7 @@ def test_export_gives_a_glb_download(served, session):
 
 def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
     folder, store = served
-    sid, _ = session
+    sid, _, _ = session
     app = create_app(store, folder / "dag.yaml", max_body=4096)
     bad = [
         ("post", "/api/sessions", {"content": b"{not json", "headers": JSON}, 400, None),
