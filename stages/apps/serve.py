@@ -151,6 +151,16 @@ def validation_error(exc: ValidationError | Any, drop: tuple[str, ...] = ("body"
 
 
 # --- the app -----------------------------------------------------------------------------------
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
+def _hostname(host: str) -> str:
+    """'127.0.0.1:8765' -> '127.0.0.1', '[::1]:8765' -> '::1'."""
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -161,7 +171,9 @@ def is_loopback(host: str) -> bool:
 
 
 class Guard:
-    """ASGI middleware: the token (when one is set) and the body size, before any route runs."""
+    """ASGI middleware, before any route runs: the Host (on a loopback bind, only a loopback
+    name: no DNS rebinding), the Origin (when a browser sends one, it must be the server's own:
+    no other web page may drive the server), the token (when one is set) and the body size."""
 
     def __init__(self, app: Any, token: str | None, max_body: int):
         self.app, self.token, self.max_body = app, token, max_body
@@ -169,29 +181,38 @@ class Guard:
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
-        if self.token is not None and not self._authorised(scope):
+        headers = dict(scope.get("headers") or [])
+        refusal = self._refusal(scope, headers)
+        if refusal is not None:
+            status, message, field = refusal
             if scope["type"] == "websocket":
-                await send({"type": "websocket.close", "code": 4401})
+                await send({"type": "websocket.close", "code": 4000 + status})
                 return None
-            return await _send_json(
-                send,
-                401,
-                {
-                    "error": "missing or wrong token: send "
-                    "'Authorization: Bearer TOKEN' (printed by "
-                    "gloss serve at start)",
-                    "field": "token",
-                },
-            )
+            return await _send_json(send, status, {"error": message, "field": field})
         if scope["type"] == "http":
-            headers = dict(scope.get("headers") or [])
-            length = headers.get(b"content-length")
-            if length is not None and (not length.isdigit() or int(length) > self.max_body):
-                return await _send_json(
-                    send, 413, {"error": f"request body over {self.max_body} bytes", "field": None}
-                )
             receive = self._limited(receive, send)
         return await self.app(scope, receive, send)
+
+    def _refusal(self, scope: dict, headers: dict) -> tuple[int, str, str | None] | None:
+        host = headers.get(b"host", b"").decode("latin-1")
+        if self.token is None and _hostname(host) not in LOOPBACK_NAMES:
+            return 403, f"Host {host[:60]!r} refused: this server answers loopback names only", None
+        origin = headers.get(b"origin")
+        if origin is not None and origin.decode("latin-1").split("://", 1)[-1] != host:
+            return 403, "cross-origin request refused: use the page this server serves", None
+        if self.token is not None and not self._authorised(scope):
+            return (
+                401,
+                (
+                    "missing or wrong token: send 'Authorization: Bearer TOKEN' (printed "
+                    "by gloss serve at start)"
+                ),
+                "token",
+            )
+        length = headers.get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.max_body):
+            return 413, f"request body over {self.max_body} bytes", None
+        return None
 
     def _authorised(self, scope: dict) -> bool:
         headers = dict(scope.get("headers") or [])
@@ -444,7 +465,7 @@ def create_app(
             return
         q: asyncio.Queue = asyncio.Queue()
         subscribers.setdefault(sid, set()).add(q)
-        receiving = asyncio.ensure_future(websocket.receive_text())
+        receiving = asyncio.ensure_future(_receive(websocket))
         sending = asyncio.ensure_future(q.get())
         try:
             await websocket.send_json({"type": "state", **manager.state(manager.get(sid))})
@@ -458,7 +479,7 @@ def create_app(
                 if receiving in done:
                     text = receiving.result()
                     await websocket.send_json(_ws_reply(sid, text))
-                    receiving = asyncio.ensure_future(websocket.receive_text())
+                    receiving = asyncio.ensure_future(_receive(websocket))
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
@@ -466,9 +487,11 @@ def create_app(
             sending.cancel()
             subscribers.get(sid, set()).discard(q)
 
-    def _ws_reply(sid: str, text: str) -> dict[str, Any]:
-        """The answer to one WebSocket message; never raises."""
+    def _ws_reply(sid: str, text: str | None) -> dict[str, Any]:
+        """The answer to one WebSocket message (None: a binary one); never raises."""
         try:
+            if text is None:
+                raise RequestError(400, "send messages as JSON text frames, not binary")
             if len(text) > max_body:
                 raise RequestError(413, f"message over {max_body} bytes")
             try:
@@ -495,6 +518,14 @@ def create_app(
             }
 
     return Guard(app, token, max_body)
+
+
+async def _receive(websocket: WebSocket) -> str | None:
+    """The next text message (None for a binary one); WebSocketDisconnect at the end."""
+    message = await websocket.receive()
+    if message["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(message.get("code", 1000))
+    return message.get("text")
 
 
 def _fill_params(params: dict[str, Any]) -> dict[str, Any]:

@@ -21,6 +21,7 @@ import pytest
 fastapi = pytest.importorskip("fastapi", reason="the serve extra is not installed")
 
 from fastapi.testclient import TestClient  # noqa: E402
+from starlette.websockets import WebSocketDisconnect  # noqa: E402
 
 from stages.apps.brush import load_brush  # noqa: E402
 from stages.apps.coverage import texel_map  # noqa: E402
@@ -72,6 +73,15 @@ def served(tmp_path_factory):
         yield folder, folder / "store"
 
 
+def _client(app):
+    return TestClient(app, base_url="http://127.0.0.1:8765")
+
+
+def _ws(client, url, **headers):
+    """A WebSocket session (the TestClient's own Host header for it is 'testserver')."""
+    return client.websocket_connect(url, headers={"Host": "127.0.0.1:8765", **headers})
+
+
 def _wait(client, sid, job, timeout=120.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -115,7 +125,7 @@ def session(served):
     it: (sid, texture after A, the region's faces)."""
     folder, store = served
     app = create_app(store, folder / "dag.yaml")
-    with TestClient(app) as client:
+    with _client(app) as client:
         reply = client.post("/api/sessions", json={"mesh": "ball"})
         assert reply.status_code == 201, reply.text
         sid = reply.json()["session"]["id"]
@@ -139,7 +149,7 @@ def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(served, session):
     folder, store = served
     sid, _, region = session
     app = create_app(store, folder / "dag.yaml")
-    with TestClient(app) as client:
+    with _client(app) as client:
         state = client.get(f"/api/sessions/{sid}").json()["session"]
         assert state["brushes"] == ["region"] and state["history"][0]["brush"] == "region"
         session = app.app.state.manager.get(sid)
@@ -157,9 +167,9 @@ def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
     sid, after_a, _ = session
     app = create_app(store, folder / "dag.yaml")
     with (
-        TestClient(app) as client,
-        client.websocket_connect(f"/api/sessions/{sid}/events") as ws,
-        client.websocket_connect(f"/api/sessions/{sid}/events") as watcher,
+        _client(app) as client,
+        _ws(client, f"/api/sessions/{sid}/events") as ws,
+        _ws(client, f"/api/sessions/{sid}/events") as watcher,
     ):
         assert ws.receive_json()["type"] == "state" and watcher.receive_json()["type"] == "state"
         # fill B and an undo, sent at once: the undo waits for the fill
@@ -195,10 +205,10 @@ def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
 def test_a_restarted_server_keeps_the_history(served, session):
     folder, store = served
     sid, _, _ = session
-    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+    with _client(create_app(store, folder / "dag.yaml")) as client:
         before = client.get(f"/api/sessions/{sid}").json()["session"]
         texture = _texture(client, sid)
-    with TestClient(create_app(store, folder / "dag.yaml")) as client:  # a new server
+    with _client(create_app(store, folder / "dag.yaml")) as client:  # a new server
         listed = {s["id"]: s for s in client.get("/api/sessions").json()["sessions"]}
         assert listed[sid] == before and _texture(client, sid) == texture
         pins = json.loads((store / "pins.json").read_text())
@@ -218,8 +228,8 @@ def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
     folder, store = served
     sid, _, _ = session
     with (
-        TestClient(create_app(store, folder / "dag.yaml")) as client,
-        client.websocket_connect(f"/api/sessions/{sid}/events") as ws,
+        _client(create_app(store, folder / "dag.yaml")) as client,
+        _ws(client, f"/api/sessions/{sid}/events") as ws,
     ):
         before = ws.receive_json()["session"]
         ws.send_text(json.dumps({"type": "fill", "faces": [700, 701], "params": FAST}))
@@ -239,7 +249,7 @@ def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
 def test_export_gives_a_glb_download(served, session):
     folder, store = served
     sid, _, _ = session
-    with TestClient(create_app(store, folder / "dag.yaml")) as client:
+    with _client(create_app(store, folder / "dag.yaml")) as client:
         reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]})
         assert reply.status_code == 202, reply.text
         job = _wait(client, sid, reply.json()["job"])
@@ -314,13 +324,13 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
         ("post", f"/api/sessions/{sid}/export", {"json": {"formats": ["exe"]}}, 422, "formats.0"),
         ("post", f"/api/sessions/{sid}/cancel", {"json": {"job": 5}}, 422, "job"),
     ]
-    with TestClient(app) as client:
+    with _client(app) as client:
         for method, url, kwargs, status, field in bad:
             reply = getattr(client, method)(url, **kwargs)
             assert reply.status_code == status, (url, kwargs, reply.text)
             body = reply.json()
             assert body["error"] and body["field"] == field, (url, body)
-        with client.websocket_connect(f"/api/sessions/{sid}/events") as ws:
+        with _ws(client, f"/api/sessions/{sid}/events") as ws:
             assert ws.receive_json()["type"] == "state"
             for text, field in [
                 ("{oops", None),
@@ -335,10 +345,21 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
                 reply = ws.receive_json()
                 assert reply["type"] == "error" and reply["error"], (text, reply)
                 assert reply["field"] == field, (text, reply)
+            ws.send_bytes(b"\x00\xff")
+            assert ws.receive_json()["error"].startswith("send messages as JSON text")
             ws.send_text(json.dumps({"type": "ping"}))
             assert ws.receive_json() == {"type": "pong"}
         assert client.get("/api/health").json() == {"ok": True}
-    with TestClient(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
+        # no DNS rebinding, no other web page driving the server
+        assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 403
+        evil = {"Origin": "http://evil.example"}
+        assert client.post(f"/api/sessions/{sid}/undo", headers=evil).status_code == 403
+        url = f"/api/sessions/{sid}/events"
+        with pytest.raises(WebSocketDisconnect), _ws(client, url, Origin=evil["Origin"]):
+            pass
+        same = {"Origin": "http://127.0.0.1:8765"}
+        assert client.get("/api/health", headers=same).json() == {"ok": True}
+    with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
         assert client.get("/api/health").status_code == 401
         assert (
             client.get("/api/health", headers={"Authorization": "Bearer wrong"}).status_code == 401
