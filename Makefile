@@ -19,8 +19,8 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm,serve]'
 	if command -v npm >/dev/null; then \
-	  npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10; \
-	else echo "npm not found: the glTF validator test will be skipped"; fi
+	  npm install --silent --no-audit --no-fund --prefix .node gltf-validator@2.0.0-dev.3.10 three@0.187.0; \
+	else echo "npm not found: the glTF validator test is skipped, gloss serve has no web page"; fi
 	touch $(STAMP)
 
 demo: setup

@@ -48,11 +48,14 @@ from typing import Annotated, Any, Literal
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from stages.apps.sessions import Base, Job, SessionManager
 
+WEB = Path(__file__).with_name("web")  # the page: index.html, app.js
+THREE_DIR = Path(__file__).resolve().parents[2] / ".node" / "node_modules" / "three"
 MAX_BODY = 4 * 2**20  # bytes of one request body or WebSocket message
 MAX_FACES = 2_000_000  # face indices of one selection
 NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$"
@@ -161,6 +164,11 @@ def _hostname(host: str) -> str:
     return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
 
 
+def three_folder() -> Path | None:
+    """three.js as `make setup` installs it from npm (.node/ of the project), or None."""
+    return THREE_DIR if (THREE_DIR / "build" / "three.module.js").is_file() else None
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -200,7 +208,10 @@ class Guard:
         origin = headers.get(b"origin")
         if origin is not None and origin.decode("latin-1").split("://", 1)[-1] != host:
             return 403, "cross-origin request refused: use the page this server serves", None
-        if self.token is not None and not self._authorised(scope):
+        public = scope["type"] == "http" and (
+            scope["path"] == "/" or scope["path"].startswith("/static/")
+        )  # the page and three.js hold no data; the page sends the token
+        if self.token is not None and not public and not self._authorised(scope):
             return (
                 401,
                 (
@@ -218,7 +229,7 @@ class Guard:
         headers = dict(scope.get("headers") or [])
         given = headers.get(b"authorization", b"").decode("latin-1")
         given = given[7:] if given.startswith("Bearer ") else ""
-        if not given and scope["type"] == "websocket":
+        if not given:  # the page's WebSocket and image URLs carry it as ?token=
             from urllib.parse import parse_qs
 
             query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
@@ -362,6 +373,30 @@ def create_app(
             )
         return manager.submit(sid, message.type, request)
 
+    @app.get("/")
+    async def page() -> FileResponse:
+        return FileResponse(WEB / "index.html", media_type="text/html")
+
+    @app.get("/static/app.js")
+    async def script() -> FileResponse:
+        return FileResponse(WEB / "app.js", media_type="text/javascript")
+
+    three = three_folder()
+    if three is not None:
+        app.mount("/static/three", StaticFiles(directory=three), name="three")
+    else:
+
+        @app.get("/static/three/{path:path}")
+        async def no_three(path: str) -> JSONResponse:
+            return JSONResponse(
+                {
+                    "error": "three.js is not installed: run make setup (npm "
+                    f"install three into {THREE_DIR})",
+                    "field": None,
+                },
+                404,
+            )
+
     @app.get("/api/health")
     async def health() -> dict:
         return {"ok": True}
@@ -427,6 +462,22 @@ def create_app(
         if found is None or found.session != sid:
             raise RequestError(404, f"no job {job_id[:40]!r} in this session", "job")
         return found.event(state=found.state)
+
+    @app.get("/api/sessions/{sid}/mesh.json")
+    async def mesh(sid: str) -> dict:
+        """The working mesh the face indices of fills refer to (vertices, faces, uv)."""
+        session = session_of(sid)
+        if not session.opened:
+            raise RequestError(409, "the session is still opening: wait for its open job")
+        from stages.io.mesh_artifact import load_prepared
+
+        record = session.base_outputs[session.base.mesh]["mesh"]
+        working = load_prepared(manager.store.output_path(record)).mesh
+        return {
+            "vertices": working.vertices.astype("float32").tolist(),
+            "faces": working.faces.tolist(),
+            "uv": working.uv.astype("float32").tolist(),
+        }
 
     @app.get("/api/sessions/{sid}/texture.png")
     async def texture(sid: str) -> FileResponse:

@@ -82,9 +82,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"  Authorization: Bearer {token}",
             flush=True,
         )
-    print(
-        f"gloss serve: http://{args.host}:{args.port}/ (store {args.store}, DAG {args.dag})",
-        flush=True,
-    )
+    page = f"http://{args.host}:{args.port}/" + (f"#token={token}" if token else "")
+    print(f"gloss serve: {page} (store {args.store}, DAG {args.dag})", flush=True)
     uvicorn.run(app, host=args.host, port=args.port, ws_max_size=MAX_BODY, log_level="warning")
     return 0

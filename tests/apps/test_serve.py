@@ -26,7 +26,7 @@ from starlette.websockets import WebSocketDisconnect  # noqa: E402
 from stages.apps.brush import load_brush  # noqa: E402
 from stages.apps.coverage import texel_map  # noqa: E402
 from stages.apps.fill import selection_from_faces  # noqa: E402
-from stages.apps.serve import create_app  # noqa: E402
+from stages.apps.serve import create_app, three_folder  # noqa: E402
 from stages.geometry.raycast import RayCaster  # noqa: E402
 from stages.io.mesh_artifact import load_prepared  # noqa: E402
 from tests.apps.scenes import one_view, true_texture  # noqa: E402
@@ -421,3 +421,26 @@ def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
     finally:
         server.terminate()
         server.wait(timeout=10)
+
+
+def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
+    folder, store = served
+    sid, _, _ = session
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        page = client.get("/")
+        assert page.status_code == 200 and "/static/app.js" in page.text
+        assert "importmap" in page.text and client.get("/static/app.js").status_code == 200
+        three = client.get("/static/three/build/three.module.js")
+        if three_folder() is None:
+            assert three.status_code == 404 and "make setup" in three.json()["error"]
+        else:
+            assert three.status_code == 200 and "REVISION" in three.text
+        assert client.get("/static/three/../../pins.json").status_code == 404
+        mesh = client.get(f"/api/sessions/{sid}/mesh.json").json()
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert len(mesh["faces"]) == state["faces"] and len(mesh["uv"]) == len(mesh["vertices"])
+    with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
+        assert client.get("/").status_code == 200  # the page asks for the token itself
+        url = f"/api/sessions/{sid}/texture.png"
+        assert client.get(url).status_code == 401
+        assert client.get(f"{url}?token=s3cret").status_code == 200

@@ -1,0 +1,213 @@
+// The page of `gloss serve`: a session's mesh with its current texture, face selection by
+// painting, and the session's operations over its WebSocket. three.js comes from npm (make setup).
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+
+const token = new URLSearchParams(location.hash.slice(1)).get("token");
+const $ = (id) => document.getElementById(id);
+const withToken = (url) => (token ? `${url}${url.includes("?") ? "&" : "?"}token=${token}` : url);
+
+async function api(method, path, body) {
+  const headers = { "Content-Type": "application/json" };
+  if (token) headers.Authorization = `Bearer ${token}`;
+  const reply = await fetch(path, { method, headers, body: body && JSON.stringify(body) });
+  const data = await reply.json();
+  if (!reply.ok) throw new Error(data.error || reply.statusText);
+  return data;
+}
+
+function status(line) {
+  const box = $("status");
+  box.textContent = `${line}\n${box.textContent}`.slice(0, 4000);
+}
+
+// --- the scene --------------------------------------------------------------------------------
+const view = $("view");
+const renderer = new THREE.WebGLRenderer({ antialias: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+view.appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x202020);
+scene.add(new THREE.AmbientLight(0xffffff, 1.2));
+const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+sun.position.set(1, 2, 3);
+scene.add(sun);
+const camera = new THREE.PerspectiveCamera(40, 1, 0.01, 100);
+camera.position.set(0, 0.4, 2.2);
+const controls = new OrbitControls(camera, renderer.domElement);
+const raycaster = new THREE.Raycaster();
+
+function resize() {
+  renderer.setSize(view.clientWidth, view.clientHeight);
+  camera.aspect = view.clientWidth / view.clientHeight;
+  camera.updateProjectionMatrix();
+}
+window.addEventListener("resize", resize);
+resize();
+renderer.setAnimationLoop(() => renderer.render(scene, camera));
+
+let sid = null, ws = null, mesh = null, overlay = null, centroids = null, positions = null;
+let faces = null, meshName = "mesh";
+const selected = new Set();
+
+async function loadMesh() {
+  const data = await api("GET", `/api/sessions/${sid}/mesh.json`);
+  positions = new Float32Array(data.vertices.flat());
+  faces = new Uint32Array(data.faces.flat());
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+  geometry.setAttribute("uv", new THREE.BufferAttribute(new Float32Array(data.uv.flat()), 2));
+  geometry.setIndex(new THREE.BufferAttribute(faces, 1));
+  geometry.computeVertexNormals();
+  centroids = new Float32Array(faces.length);
+  for (let f = 0; f < faces.length; f += 3)
+    for (let k = 0; k < 3; k++)
+      centroids[f + k] = (positions[3 * faces[f] + k] + positions[3 * faces[f + 1] + k] +
+                          positions[3 * faces[f + 2] + k]) / 3;
+  if (mesh) scene.remove(mesh, overlay);
+  mesh = new THREE.Mesh(geometry, new THREE.MeshLambertMaterial({ color: 0x888888 }));
+  overlay = new THREE.Mesh(new THREE.BufferGeometry(), new THREE.MeshBasicMaterial({
+    color: 0xff3030, transparent: true, opacity: 0.45, polygonOffset: true,
+    polygonOffsetFactor: -2, depthWrite: false }));
+  scene.add(mesh, overlay);
+  selected.clear();
+  showSelection();
+  await loadTexture();
+}
+
+async function loadTexture() {
+  const url = withToken(`/api/sessions/${sid}/texture.png?t=${Date.now()}`);
+  const probe = await fetch(url, { method: "GET" });
+  if (!probe.ok) {  // no texture yet: plain grey
+    mesh.material = new THREE.MeshLambertMaterial({ color: 0x888888 });
+    return;
+  }
+  const texture = new THREE.Texture(await createImageBitmap(await probe.blob(),
+                                                            { imageOrientation: "flipY" }));
+  texture.flipY = false;  // flipped by createImageBitmap (UV v = 0 is the bottom row)
+  texture.colorSpace = THREE.SRGBColorSpace;
+  texture.needsUpdate = true;
+  mesh.material = new THREE.MeshLambertMaterial({ map: texture });
+}
+
+function showSelection() {
+  const chosen = new Float32Array(selected.size * 9);
+  let i = 0;
+  for (const f of selected) {
+    for (let k = 0; k < 3; k++) {
+      const v = faces[3 * f + k];
+      chosen.set(positions.subarray(3 * v, 3 * v + 3), 9 * i + 3 * k);
+    }
+    i++;
+  }
+  overlay.geometry.dispose();
+  overlay.geometry = new THREE.BufferGeometry();
+  overlay.geometry.setAttribute("position", new THREE.BufferAttribute(chosen, 3));
+  $("count").textContent = selected.size;
+}
+
+let painting = 0;  // +1 select, -1 unselect
+renderer.domElement.addEventListener("pointerdown", (e) => {
+  if (!mesh || !(e.shiftKey || e.ctrlKey || e.metaKey)) return;
+  painting = e.shiftKey ? 1 : -1;
+  controls.enabled = false;
+  paint(e);
+});
+renderer.domElement.addEventListener("pointermove", (e) => painting && paint(e));
+window.addEventListener("pointerup", () => { painting = 0; controls.enabled = true; });
+
+function paint(e) {
+  const box = renderer.domElement.getBoundingClientRect();
+  const pointer = new THREE.Vector2(((e.clientX - box.left) / box.width) * 2 - 1,
+                                    -((e.clientY - box.top) / box.height) * 2 + 1);
+  raycaster.setFromCamera(pointer, camera);
+  const hit = raycaster.intersectObject(mesh)[0];
+  if (!hit) return;
+  const r2 = Number($("radius").value) ** 2;
+  for (let f = 0; f < faces.length / 3; f++) {
+    const dx = centroids[3 * f] - hit.point.x, dy = centroids[3 * f + 1] - hit.point.y,
+          dz = centroids[3 * f + 2] - hit.point.z;
+    if (dx * dx + dy * dy + dz * dz < r2 || f === hit.faceIndex)
+      painting > 0 ? selected.add(f) : selected.delete(f);
+  }
+  showSelection();
+}
+
+// --- the session --------------------------------------------------------------------------------
+function connect() {
+  if (ws) ws.close();
+  const scheme = location.protocol === "https:" ? "wss" : "ws";
+  ws = new WebSocket(withToken(`${scheme}://${location.host}/api/sessions/${sid}/events`));
+  ws.onmessage = async (message) => {
+    const event = JSON.parse(message.data);
+    if (event.type === "progress") {
+      status(`${event.kind}: ${event.desc} ${event.done}/${event.total}`);
+    } else if (event.type === "error") {
+      status(`error: ${event.error}`);
+    } else if (event.type !== "pong") {
+      status(`${event.kind || ""} ${event.type}${event.error ? `: ${event.error}` : ""}`);
+    }
+    if (event.type === "done" && event.kind === "open") await loadMesh();
+    if (event.type === "done" && ["fill", "undo", "redo"].includes(event.kind)) {
+      await loadTexture();
+      if (event.kind === "fill") { selected.clear(); showSelection(); }
+    }
+    if (event.type === "done" && event.kind === "export") {
+      const name = `${meshName}.glb`;
+      const url = withToken(`/api/sessions/${sid}/exports/${event.result.export}/${name}`);
+      $("download").innerHTML = `<a href="${url}" download="${name}">download</a>`;
+    }
+    const state = event.session ? event : event.result;
+    if (state && state.session) showState(state.session);
+  };
+}
+
+function showState(session) {
+  $("undo").disabled = !session.can_undo;
+  $("redo").disabled = !session.can_redo;
+  const brush = $("brush"), current = brush.value;
+  brush.innerHTML = '<option value="">the DAG\'s</option>' +
+    session.brushes.map((b) => `<option>${b}</option>`).join("");
+  brush.value = current;
+}
+
+async function open(id) {
+  sid = id;
+  const state = await api("GET", `/api/sessions/${sid}`);
+  meshName = state.session.mesh;
+  showState(state.session);
+  connect();
+  if (state.session.opened) await loadMesh();
+  else status("opening the session (its DAG's runs)...");
+}
+
+const send = (message) => ws && ws.send(JSON.stringify(message));
+$("fill").onclick = () => {
+  if (!selected.size) return status("select faces first (shift + drag)");
+  send({ type: "fill", faces: [...selected], brush: $("brush").value || null });
+};
+$("undo").onclick = () => send({ type: "undo" });
+$("redo").onclick = () => send({ type: "redo" });
+$("cancel").onclick = () => send({ type: "cancel" });
+$("export").onclick = () => send({ type: "export", formats: ["glb"] });
+$("clear").onclick = () => { selected.clear(); showSelection(); };
+$("sessions").onchange = (e) => e.target.value && open(e.target.value);
+$("new").onclick = async () => {
+  const created = await api("POST", "/api/sessions", { mesh: $("meshes").value });
+  await listSessions(created.session.id);
+  await open(created.session.id);
+};
+
+async function listSessions(chosen) {
+  const { sessions } = await api("GET", "/api/sessions");
+  $("sessions").innerHTML = '<option value="">(pick a session)</option>' + sessions.map(
+    (s) => `<option value="${s.id}">${s.mesh} ${s.id.slice(0, 8)} (${s.cursor}/${s.steps})` +
+           "</option>").join("");
+  if (chosen) $("sessions").value = chosen;
+}
+
+(async () => {
+  const { meshes } = await api("GET", "/api/meshes");
+  $("meshes").innerHTML = meshes.map((m) => `<option>${m}</option>`).join("");
+  await listSessions();
+})().catch((e) => status(`error: ${e.message}`));
