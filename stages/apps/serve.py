@@ -304,7 +304,8 @@ def create_app(
         if loop is None or loop.is_closed():
             return
         for q in list(subscribers.get(sid, ())):
-            loop.call_soon_threadsafe(q.put_nowait, event)
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile (shutdown)
+                loop.call_soon_threadsafe(q.put_nowait, event)
 
     manager = SessionManager(store, dag, base, emit)
 

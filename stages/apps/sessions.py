@@ -42,6 +42,7 @@ FORMAT = "gloss-serve-session"
 VERSION = 1
 POLL_S = 0.2  # how often a running job's pipe and progress files are read
 PIN_NOTE = "gloss serve session "
+KEEP_JOBS = 1000  # finished jobs a server remembers (GET .../jobs/ID)
 
 
 @dataclass(frozen=True)
@@ -438,6 +439,14 @@ class SessionManager:
             except Exception as exc:  # a failed operation is reported; the server stays up
                 job.state, job.error = "failed", str(exc) or type(exc).__name__
             self.emit(sid, job.event())
+            self._prune()
+
+    def _prune(self) -> None:
+        """Forget the oldest finished jobs beyond KEEP_JOBS (their results are in the history)."""
+        with self._lock:
+            finished = [k for k, j in self.jobs.items() if j.state not in ("queued", "running")]
+            for key in finished[: max(0, len(finished) - KEEP_JOBS)]:
+                del self.jobs[key]
 
     def _do(self, job: Job) -> dict[str, Any]:
         session = self.sessions.get(job.session)

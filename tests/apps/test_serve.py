@@ -6,12 +6,14 @@ the texture changes, not what it looks like."""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -246,18 +248,20 @@ def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
         assert client.get("/api/health").json() == {"ok": True}
 
 
-def test_export_gives_a_glb_download(served, session):
+def test_export_gives_glb_and_usdz_downloads(served, session):
     folder, store = served
     sid, _, _ = session
     with _client(create_app(store, folder / "dag.yaml")) as client:
-        reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]})
+        reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb", "usdz"]})
         assert reply.status_code == 202, reply.text
         job = _wait(client, sid, reply.json()["job"])
         assert job["state"] == "done", job
         export = job["result"]["export"]
-        assert job["result"]["files"] == ["ball.glb"]
+        assert job["result"]["files"] == ["ball.glb", "ball.usdz"]
         glb = client.get(f"/api/sessions/{sid}/exports/{export}/ball.glb")
         assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+        usdz = client.get(f"/api/sessions/{sid}/exports/{export}/ball.usdz")
+        assert usdz.status_code == 200 and usdz.content[:2] == b"PK"  # a zip archive
         for name in ("..%2Fsession.json", "..", ".glb", "export.json", "ball.glb%00"):
             reply = client.get(f"/api/sessions/{sid}/exports/{export}/{name}")
             assert reply.status_code == 404, (name, reply.text)
@@ -375,52 +379,55 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextlib.contextmanager
+def _gloss_serve(folder, store, host="127.0.0.1"):
+    """The real server (`gloss serve`, uvicorn) in a subprocess: (base URL, its first lines)."""
+    import httpx
+
+    port = _free_port()
+    argv = ["serve", "--dag", str(folder / "dag.yaml"), "--store", str(store), "--host", host]
+    server = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *argv, "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        cwd=ROOT,
+    )
+    lines: list[str] = []  # all it prints, read as it comes (a full pipe would block it)
+    reader = threading.Thread(target=lambda: lines.extend(server.stdout), daemon=True)
+    reader.start()
+    try:
+        base = f"http://127.0.0.1:{port}"
+        end = time.monotonic() + 30
+        while True:
+            try:
+                httpx.get(f"{base}/", timeout=2)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < end and server.poll() is None, "".join(lines)
+                time.sleep(0.2)
+        yield base, lines
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
 def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
     import httpx
 
     folder, store = served
-    port = _free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    server = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.cli",
-            "serve",
-            "--dag",
-            str(folder / "dag.yaml"),
-            "--store",
-            str(store),
-            "--host",
-            "0.0.0.0",
-            "--port",
-            str(port),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-        cwd=ROOT,
-    )
-    try:
-        line = server.stdout.readline()
-        assert "not a loopback address" in line, line
-        token = server.stdout.readline().split("Bearer ", 1)[1].strip()
-        url = f"http://127.0.0.1:{port}/api/health"
-        end = time.monotonic() + 30
-        while True:
-            try:
-                reply = httpx.get(url, timeout=2)
-                break
-            except httpx.TransportError:
-                assert time.monotonic() < end and server.poll() is None, "server did not start"
-                time.sleep(0.2)
+    with _gloss_serve(folder, store, host="0.0.0.0") as (base, lines):
+        end = time.monotonic() + 10
+        while len(lines) < 3 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert "not a loopback address" in lines[0], lines
+        token = lines[1].split("Bearer ", 1)[1].strip()
+        assert f"#token={token}" in lines[2]  # the page's address carries it
+        reply = httpx.get(f"{base}/api/health", timeout=5)
         assert reply.status_code == 401 and reply.json()["field"] == "token"
-        ok = httpx.get(url, headers={"Authorization": f"Bearer {token}"}, timeout=2)
+        ok = httpx.get(f"{base}/api/health", headers={"Authorization": f"Bearer {token}"})
         assert ok.json() == {"ok": True}
-    finally:
-        server.terminate()
-        server.wait(timeout=10)
 
 
 def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
@@ -444,3 +451,103 @@ def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
         url = f"/api/sessions/{sid}/texture.png"
         assert client.get(url).status_code == 401
         assert client.get(f"{url}?token=s3cret").status_code == 200
+
+
+def _chromium():
+    """Headless Debian chromium through selenium, drawing WebGL with SwiftShader; skips the test
+    when either is missing (`make setup` installs both)."""
+    import shutil
+
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
+    from selenium.webdriver.chrome.service import Service
+
+    driver, browser = shutil.which("chromedriver"), shutil.which("chromium")
+    if driver is None or browser is None:
+        pytest.skip("Debian chromium and chromium-driver are not installed")
+    if three_folder() is None:
+        pytest.skip("three.js is not installed (npm)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = browser
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-dev-shm-usage",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--window-size=900,700",
+    ):
+        options.add_argument(arg)
+    return webdriver.Chrome(service=Service(driver), options=options)
+
+
+def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session):
+    import httpx
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    folder, store = served
+    sid, _, _ = session
+    browser = _chromium()
+    try:
+        with _gloss_serve(folder, store) as (base, printed):
+            before = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            browser.get(f"{base}/")
+            wait = WebDriverWait(browser, 90, poll_frequency=0.2)
+            until = wait.until
+
+            def _until(condition):  # on a timeout, say what the page's status shows
+                try:
+                    return until(condition)
+                except TimeoutException:
+                    status = browser.find_element(By.ID, "status").text
+                    raise AssertionError(
+                        f"page status:\n{status}\nserver:\n{''.join(printed)}"
+                    ) from None
+
+            wait.until = _until
+            wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, f"option[value='{sid}']"))
+            browser.find_element(By.CSS_SELECTOR, f"option[value='{sid}']").click()
+            wait.until(lambda d: "state" in d.find_element(By.ID, "status").text)
+            time.sleep(1)  # the mesh and its texture load
+            browser.execute_script(
+                "document.getElementById('radius').value = '0.02';"
+                f"document.getElementById('params').value = '{json.dumps(FAST)}';"
+            )
+            canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
+            (
+                ActionChains(browser)
+                .key_down(Keys.SHIFT)
+                .move_to_element(canvas)
+                .click_and_hold()
+                .move_by_offset(25, 10)
+                .release()
+                .key_up(Keys.SHIFT)
+                .perform()
+            )
+            count = int(browser.find_element(By.ID, "count").text)
+            assert count > 0, "shift + drag selected no face"
+            browser.find_element(By.ID, "fill").click()
+            wait.until(lambda d: "fill done" in d.find_element(By.ID, "status").text)
+            filled = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert filled["cursor"] == before["cursor"] + 1
+            assert filled["history"][-1]["faces"] == count
+            assert browser.find_element(By.ID, "count").text == "0"  # the selection clears
+            browser.find_element(By.ID, "undo").click()
+            wait.until(lambda d: "undo done" in d.find_element(By.ID, "status").text)
+            state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert state["cursor"] == before["cursor"] and state["can_redo"]
+            browser.find_element(By.ID, "export").click()
+            link = wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#download a"))[0]
+            glb = httpx.get(link.get_attribute("href"))
+            assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+            errors = [
+                e
+                for e in browser.get_log("browser")
+                if e["level"] == "SEVERE" and "favicon" not in e["message"]
+            ]
+            assert not errors, errors
+    finally:
+        browser.quit()

@@ -41,10 +41,19 @@ function resize() {
   renderer.setSize(view.clientWidth, view.clientHeight);
   camera.aspect = view.clientWidth / view.clientHeight;
   camera.updateProjectionMatrix();
+  redraw();
 }
+// Drawn only when something changed (a continuous loop would keep a CPU busy drawing the same
+// picture, which is what a software WebGL does in a headless browser).
+let pending = false;
+function redraw() {
+  if (pending) return;
+  pending = true;
+  requestAnimationFrame(() => { pending = false; renderer.render(scene, camera); });
+}
+controls.addEventListener("change", redraw);
 window.addEventListener("resize", resize);
 resize();
-renderer.setAnimationLoop(() => renderer.render(scene, camera));
 
 let sid = null, ws = null, mesh = null, overlay = null, centroids = null, positions = null;
 let faces = null, meshName = "mesh";
@@ -80,7 +89,7 @@ async function loadTexture() {
   const probe = await fetch(url, { method: "GET" });
   if (!probe.ok) {  // no texture yet: plain grey
     mesh.material = new THREE.MeshLambertMaterial({ color: 0x888888 });
-    return;
+    return redraw();
   }
   const texture = new THREE.Texture(await createImageBitmap(await probe.blob(),
                                                             { imageOrientation: "flipY" }));
@@ -88,6 +97,7 @@ async function loadTexture() {
   texture.colorSpace = THREE.SRGBColorSpace;
   texture.needsUpdate = true;
   mesh.material = new THREE.MeshLambertMaterial({ map: texture });
+  redraw();
 }
 
 function showSelection() {
@@ -104,6 +114,7 @@ function showSelection() {
   overlay.geometry = new THREE.BufferGeometry();
   overlay.geometry.setAttribute("position", new THREE.BufferAttribute(chosen, 3));
   $("count").textContent = selected.size;
+  redraw();
 }
 
 let painting = 0;  // +1 select, -1 unselect
@@ -157,8 +168,9 @@ function connect() {
       const url = withToken(`/api/sessions/${sid}/exports/${event.result.export}/${name}`);
       $("download").innerHTML = `<a href="${url}" download="${name}">download</a>`;
     }
-    const state = event.session ? event : event.result;
-    if (state && state.session) showState(state.session);
+    // the state: in the first message, and in the result of each finished operation
+    const state = event.type === "state" ? event : event.result;
+    if (state && typeof state.session === "object") showState(state.session);
   };
 }
 
@@ -184,7 +196,13 @@ async function open(id) {
 const send = (message) => ws && ws.send(JSON.stringify(message));
 $("fill").onclick = () => {
   if (!selected.size) return status("select faces first (shift + drag)");
-  send({ type: "fill", faces: [...selected], brush: $("brush").value || null });
+  let params;
+  try {
+    params = JSON.parse($("params").value || "{}");
+  } catch (e) {
+    return status(`fill parameters are not JSON: ${e.message}`);
+  }
+  send({ type: "fill", faces: [...selected], brush: $("brush").value || null, params });
 };
 $("undo").onclick = () => send({ type: "undo" });
 $("redo").onclick = () => send({ type: "redo" });
