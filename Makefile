@@ -6,6 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.setup-stamp
 EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2
+BROWSER_PACKAGES := chromium chromium-driver
 
 .PHONY: setup demo test base-model
 setup: $(STAMP)
@@ -15,6 +16,12 @@ $(STAMP): pyproject.toml Makefile
 	if ! PATH="$$PATH:/sbin:/usr/sbin" ldconfig -p | grep -q 'libEGL_mesa.so.0'; then \
 	  if [ "$$(id -u)" = 0 ]; then apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; \
 	  else sudo apt-get install -y -qq $(EGL_PACKAGES) >/dev/null; fi; fi
+	@# gloss serve's browser test drives Debian's chromium (best effort: skipped without it).
+	if ! command -v chromedriver >/dev/null; then \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get install -y -qq $(BROWSER_PACKAGES) >/dev/null 2>&1 || \
+	  { $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $(BROWSER_PACKAGES) >/dev/null; } || \
+	  echo "chromium not installed: the gloss serve browser test will be skipped"; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm,serve]'

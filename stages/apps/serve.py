@@ -293,9 +293,15 @@ def create_app(
         ("texture", base.texture),
     ):
         if name is not None and name not in dag_file.instances:
+            hint = (
+                " or add one to the DAG, e.g. `make_brush: {params: {source: view, resolution: "
+                "32}}` (resolution: the model's patch size)"
+                if what == "brush"
+                else ""
+            )
             raise LookupError(
                 f"{Path(dag).name} has no instance {name!r} to take the {what} "
-                f"from; name one with --{'mesh-instance' if what == 'mesh' else what}"
+                f"from; name one with --{'mesh-instance' if what == 'mesh' else what}{hint}"
             )
     subscribers: dict[str, set[asyncio.Queue]] = {}
     loop: asyncio.AbstractEventLoop | None = None
