@@ -192,13 +192,27 @@ def fill_spec(
     }
 
 
+def serve_jobs(conn: Any) -> None:
+    """Child process: run the jobs the server sends, one after another, until the pipe closes.
+    The process stays warm between them (the fill stage keeps its model loaded)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the server, which stops this
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        run_job(job, conn)
+
+
 def run_job(job: dict[str, Any], conn: Any) -> None:
-    """Child process: run `job["targets"]` of the DAG plus `job["instances"]` for one mesh as
-    pinned runs; send ("keys", {node: key}) of the runs that will compute, then ("done",
-    {instance: {"key", "outputs"}}) or ("error", message)."""
+    """Run `job["targets"]` of the DAG plus `job["instances"]` for one mesh as pinned runs;
+    send ("keys", {node: key}) of the runs that will compute, then ("done", {instance: {"key",
+    "outputs"}}) or ("error", message)."""
     try:
         conn.send(("done", _run(job, conn)))
-    except BaseException as exc:  # reported to the server; the child ends either way
+    except Exception as exc:  # reported to the server; the worker goes on
         message = (
             str(exc)
             if isinstance(exc, LookupError | ValueError)
@@ -206,8 +220,40 @@ def run_job(job: dict[str, Any], conn: Any) -> None:
         )
         with contextlib.suppress(OSError):
             conn.send(("error", message))
-    finally:
-        conn.close()
+
+
+class Worker:
+    """A session's child process (spawned: no state of the server is inherited)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.process: Any = None
+        self.conn: Any = None
+
+    def ready(self) -> Any:
+        """The pipe to a running child (started when there is none)."""
+        if self.process is None or not self.process.is_alive():
+            self.stop()
+            context = multiprocessing.get_context("spawn")
+            self.conn, child = context.Pipe(duplex=True)
+            self.process = context.Process(
+                target=serve_jobs, args=(child,), daemon=True, name=self.name
+            )
+            self.process.start()
+            child.close()
+        return self.conn
+
+    def stop(self) -> None:
+        """Kill the child (a cancelled run ends here; the next job starts a new one)."""
+        if self.process is not None and self.process.is_alive():
+            self.process.terminate()
+            self.process.join(timeout=5)
+            if self.process.is_alive():
+                self.process.kill()
+                self.process.join()
+        if self.conn is not None:
+            self.conn.close()
+        self.process = self.conn = None
 
 
 def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
@@ -308,6 +354,7 @@ class SessionManager:
         self.jobs: dict[str, Job] = {}
         self._queues: dict[str, queue.Queue[Job | None]] = {}
         self._threads: dict[str, threading.Thread] = {}
+        self._workers: dict[str, Worker] = {}
         self._lock = threading.RLock()
         self._closing = False
         self._load()
@@ -349,6 +396,9 @@ class SessionManager:
         with self._lock:
             del self.sessions[sid]
             (self.root / sid / "session.json").unlink(missing_ok=True)
+        worker = self._workers.get(sid)
+        if worker is not None and not self.busy(sid):  # a busy one stops when it is cancelled
+            worker.stop()
         self._release(session.keys())
 
     def write_faces(self, session: Session, faces: list[int]) -> Path:
@@ -418,6 +468,8 @@ class SessionManager:
             self._queues[sid].put(None)
         for thread in self._threads.values():
             thread.join(timeout=10)
+        for worker in self._workers.values():
+            worker.stop()
 
     def _work(self, sid: str) -> None:
         jobs = self._queues[sid]
@@ -616,13 +668,10 @@ class SessionManager:
             "targets": targets,
             "instances": instances,
         }
-        context = multiprocessing.get_context("spawn")
-        receive, send = context.Pipe(duplex=False)
-        child = context.Process(
-            target=run_job, args=(spec, send), daemon=True, name=f"gloss-serve-{job.id}"
-        )
-        child.start()
-        send.close()
+        worker = self._workers.setdefault(session.id, Worker(f"gloss-serve-{session.id[:8]}"))
+        receive = worker.ready()
+        receive.send(spec)
+        done = False
         keys: dict[str, str] = {}
         seen: dict[str, str] = {}
         try:
@@ -634,9 +683,9 @@ class SessionManager:
                     if receive.poll(POLL_S):
                         message = receive.recv()
                 except (EOFError, OSError):
-                    child.join(timeout=5)
+                    code = worker.process.exitcode if worker.process else None
                     raise RuntimeError(
-                        f"the run's process ended (exit code {child.exitcode}) without a result"
+                        f"the run's process ended (exit code {code}) without a result"
                     ) from None
                 if message is not None:
                     kind, payload = message
@@ -644,8 +693,10 @@ class SessionManager:
                         keys = payload
                         self.emit(session.id, job.event(type="runs", runs=keys))
                     elif kind == "done":
+                        done = True
                         return payload
                     else:
+                        done = True
                         raise RuntimeError(payload)
                 for node, key in keys.items():
                     try:
@@ -667,10 +718,5 @@ class SessionManager:
                             ),
                         )
         finally:
-            if child.is_alive():
-                child.terminate()
-                child.join(timeout=5)
-                if child.is_alive():
-                    child.kill()
-                    child.join()
-            receive.close()
+            if not done:  # cancelled, or the child died: a fresh one for the next job
+                worker.stop()

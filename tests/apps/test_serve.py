@@ -226,7 +226,7 @@ def test_a_restarted_server_keeps_the_history(served, session):
             assert _texture(client, sid) == texture
 
 
-def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
+def test_a_cancelled_fill_leaves_the_history_and_the_next_job_runs(served, session):
     folder, store = served
     sid, _, _ = session
     with (
@@ -246,6 +246,9 @@ def test_a_cancelled_fill_leaves_the_history_as_it_was(served, session):
         assert after["history"] == before["history"] and after["cursor"] == before["cursor"]
         assert not (store / "runs" / key[:2] / f"{key}.json").exists()  # nothing published
         assert client.get("/api/health").json() == {"ok": True}
+        # the cancel killed the session's worker process; the next job starts a fresh one
+        job = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]}).json()["job"]
+        assert _wait(client, sid, job)["state"] == "done"
 
 
 def test_export_gives_glb_and_usdz_downloads(served, session):
