@@ -197,8 +197,11 @@ class Guard:
                 await send({"type": "websocket.close", "code": 4000 + status})
                 return None
             return await _send_json(send, status, {"error": message, "field": field})
-        if scope["type"] == "http":
-            receive = self._limited(receive, send)
+        if scope["type"] == "http" and b"content-length" not in headers:
+            receive = await self._buffered(receive)
+            if receive is None:
+                error = {"error": f"request body over {self.max_body} bytes", "field": None}
+                return await _send_json(send, 413, error)
         return await self.app(scope, receive, send)
 
     def _refusal(self, scope: dict, headers: dict) -> tuple[int, str, str | None] | None:
@@ -236,24 +239,28 @@ class Guard:
             given = (query.get("token") or [""])[0]
         return hmac.compare_digest(given.encode(), self.token.encode())
 
-    def _limited(self, receive: Any, send: Any) -> Any:
-        seen = 0
-        max_body = self.max_body
-
-        async def limited() -> dict:
-            nonlocal seen
+    async def _buffered(self, receive: Any) -> Any:
+        """A body sent without a length (chunked), read here up to `max_body` bytes: a receive
+        that replays it, or None when it is too large (or the client left)."""
+        body, more = b"", True
+        while more:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > max_body:
-                    raise BodyTooLarge
-            return message
+            if message["type"] != "http.request":
+                return None
+            body += message.get("body", b"")
+            more = message.get("more_body", False)
+            if len(body) > self.max_body:
+                return None
+        replayed = False
 
-        return limited
+        async def replay() -> dict:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
 
-
-class BodyTooLarge(Exception):
-    pass
+        return replay
 
 
 async def _send_json(send: Any, status: int, body: dict) -> None:
@@ -339,12 +346,6 @@ def create_app(
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return JSONResponse({"error": str(exc.detail), "field": None}, status_code=exc.status_code)
-
-    @app.exception_handler(BodyTooLarge)
-    async def _too_large(request: Request, exc: BodyTooLarge) -> JSONResponse:
-        return JSONResponse(
-            {"error": f"request body over {max_body} bytes", "field": None}, status_code=413
-        )
 
     @app.exception_handler(Exception)
     async def _crashed(request: Request, exc: Exception) -> JSONResponse:
@@ -538,7 +539,7 @@ def create_app(
                     text = receiving.result()
                     await websocket.send_json(_ws_reply(sid, text))
                     receiving = asyncio.ensure_future(_receive(websocket))
-        except (WebSocketDisconnect, RuntimeError):
+        except Exception:  # the client went away (however the server says so)
             pass
         finally:
             receiving.cancel()

@@ -367,12 +367,20 @@ class SessionManager:
             except (OSError, ValueError, TypeError, KeyError):
                 continue  # a file of another version or hand-edited: left alone
             if session.id == path.parent.name and session.dag == self.dag_path:
+                for step in [*session.steps, *session.brushes.values()]:
+                    if step.params.get("faces") and not Path(step.params["faces"]).is_absolute():
+                        step.params["faces"] = str(self.store.root / step.params["faces"])
                 self.sessions[session.id] = session
 
     def save(self, session: Session) -> None:
+        """Write the history atomically; face list paths relative to the store (it may move)."""
+        data = session.to_json()
+        for step in [*data["steps"], *data["brushes"].values()]:
+            faces = Path(step["params"].get("faces") or "")
+            if faces.is_absolute() and faces.is_relative_to(self.store.root):
+                step["params"]["faces"] = str(faces.relative_to(self.store.root))
         atomic_write(
-            self.root / session.id / "session.json",
-            json.dumps(session.to_json(), indent=1, sort_keys=True),
+            self.root / session.id / "session.json", json.dumps(data, indent=1, sort_keys=True)
         )
 
     def get(self, sid: str) -> Session:
@@ -567,8 +575,8 @@ class SessionManager:
         for name, w in brush.wiring.items():
             if name not in ("partial_textures", "cameras", "mesh") or w is None:
                 continue
-            if not hasattr(w, "instance"):
-                continue
+            if not hasattr(w, "instance") or w.instance not in dag.instances:
+                continue  # the mesh source, or an optional input the DAG does not have
             wiring[name] = _wire_spec(w.instance, w.output, w.mesh)
         if "partial_textures" not in wiring or "cameras" not in wiring:
             raise LookupError(

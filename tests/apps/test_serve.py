@@ -315,6 +315,13 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
             "brush",
         ),
         ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": list(range(5000))}}, 413, None),
+        (  # a chunked body with no length
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"content": iter([b'{"faces": [' + b"1, " * 3000 + b"1]}"]), "headers": JSON},
+            413,
+            None,
+        ),
         (
             "post",
             "/api/sessions/0123456789abcdef0123456789abcdef/fill",
