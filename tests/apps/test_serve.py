@@ -364,6 +364,19 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
             ws.send_text(json.dumps({"type": "ping"}))
             assert ws.receive_json() == {"type": "pong"}
         assert client.get("/api/health").json() == {"ok": True}
+        # random bodies (seeded) to every operation of an unknown session: all refused, no 5xx
+        rng = np.random.default_rng(0)
+        nobody = "f" * 32
+        for _ in range(60):
+            body = _random_json(rng, depth=3)
+            for url in ("/api/sessions", *(f"/api/sessions/{nobody}/{op}" for op in OPS)):
+                if url == "/api/sessions" and isinstance(body, dict) and body.get("mesh"):
+                    continue
+                reply = client.post(url, content=json.dumps(body), headers=JSON)
+                assert 400 <= reply.status_code < 500, (url, body, reply.text)
+            raw = bytes(rng.integers(0, 256, int(rng.integers(1, 64)), dtype=np.uint8))
+            reply = client.post(f"/api/sessions/{nobody}/fill", content=raw, headers=JSON)
+            assert 400 <= reply.status_code < 500, (raw, reply.text)
         # no DNS rebinding, no other web page driving the server
         assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 403
         evil = {"Origin": "http://evil.example"}
@@ -381,6 +394,26 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
         assert client.get("/api/health", headers={"Authorization": "Bearer s3cret"}).json() == {
             "ok": True
         }
+
+
+OPS = ("fill", "brush", "export", "undo", "redo", "cancel")
+KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "x")
+
+
+def _random_json(rng, depth):
+    """A random JSON value: numbers, strings, lists and objects with the requests' keys."""
+    kind = int(rng.integers(0, 6 if depth else 4))
+    if kind == 0:
+        return int(rng.integers(-(2**40), 2**40))
+    if kind == 1:
+        return ["", "ball", "../../etc/passwd", "\u0000", "x" * 300, "fill"][int(rng.integers(6))]
+    if kind == 2:
+        return [None, True, 1.5e308, -0.0][int(rng.integers(4))]
+    if kind == 3:
+        return []
+    if kind == 4:
+        return [_random_json(rng, depth - 1) for _ in range(int(rng.integers(1, 4)))]
+    return {str(rng.choice(KEYS)): _random_json(rng, depth - 1) for _ in range(rng.integers(1, 4))}
 
 
 def _free_port() -> int:
