@@ -8,10 +8,12 @@ cursor along the chain; an operation after an undo drops the steps past the curs
 face lists to `<store>/sessions/<id>/faces/<digest>.txt`, so a restarted server finds it again.
 
 Every run (opening the session, a fill, a brush, an export) goes through `pipeline.runner.Runner`
-as `gloss fill` does (`stages.apps.cli`), in a spawned child process per operation: a crash of a
-stage cannot take the server down, and cancelling kills the child (the store publishes a run only
-once it has succeeded, so nothing half-made is left). Operations of one session run one at a time,
-in the order they were asked for; sessions run side by side.
+as `gloss fill` does (`stages.apps.cli`), in the session's own spawned child process (`Worker`),
+which stays warm between operations (the fill stage keeps its model loaded): a crash of a stage
+cannot take the server down, and cancelling kills the child (the store publishes a run only once
+it has succeeded, so nothing half-made is left; the next operation starts a new child).
+Operations of one session run one at a time, in the order they were asked for; sessions run side
+by side.
 
 `SessionManager` has no web code: `emit(session_id, event)` is how it tells the server what
 happens (events are JSON-ready dicts, see `Job.event`).
@@ -42,6 +44,7 @@ FORMAT = "gloss-serve-session"
 VERSION = 1
 POLL_S = 0.2  # how often a running job's pipe and progress files are read
 PIN_NOTE = "gloss serve session "
+WORKER_NOTE = "made outside a DAG run by serve_"  # pipeline/worker.py's note, our instances
 KEEP_JOBS = 1000  # finished jobs a server remembers (GET .../jobs/ID)
 
 
@@ -59,8 +62,9 @@ class Base:
 
 @dataclass
 class Step:
-    """One fill of the history: its fill parameters (JSON, `faces` a path in the session folder),
-    the session brush it used (None: the DAG's), and its run."""
+    """One fill of the history, or one session brush: its stage parameters (JSON, `faces` a path
+    in the session folder), the session brush a fill used (None: the DAG's), its run, and a
+    brush's input wiring."""
 
     params: dict[str, Any]
     brush: str | None
@@ -285,7 +289,7 @@ def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
         InlineExecutor(),
         targets=job["targets"],
         meshes=[mesh],
-        pinned=True,
+        pinned=job["pinned"],
     )
     by_id = runner.plan.by_id()
     will_run = {
@@ -419,9 +423,13 @@ class SessionManager:
 
     # pins
     def _pin(self, session: Session, keys: set[str]) -> None:
+        """Pin the keys under this server's note (taking over the note the worker gives the
+        session's own runs, so that `_release` may unpin them)."""
         pins = self.store.pins()
-        for key in keys - set(pins):
-            self.store.set_pin(key, PIN_NOTE + session.id)
+        for key in keys:
+            note = pins.get(key)
+            if note is None or note.startswith(WORKER_NOTE):
+                self.store.set_pin(key, PIN_NOTE + session.id)
 
     def _release(self, keys: set[str]) -> None:
         """Unpin the keys no session needs any more (only pins this server set)."""
@@ -675,6 +683,10 @@ class SessionManager:
             "mesh": session.mesh,
             "targets": targets,
             "instances": instances,
+            # the session's own runs are pinned as they are made; the DAG's runs that opening
+            # a session makes are the DAG's (kept as this DAG record's latest runs, and pinned
+            # under the session's note right after)
+            "pinned": job.kind != "open",
         }
         worker = self._workers.setdefault(session.id, Worker(f"gloss-serve-{session.id[:8]}"))
         receive = worker.ready()

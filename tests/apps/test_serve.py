@@ -594,3 +594,18 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             assert not errors, errors
     finally:
         browser.quit()
+
+
+def test_deleting_a_session_unpins_its_runs(served, session):
+    folder, store = served
+    sid, _, _ = session
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        keys = {s["key"] for s in client.get(f"/api/sessions/{sid}").json()["session"]["history"]}
+        pins = json.loads((store / "pins.json").read_text())
+        assert keys and all(pins[key] == f"gloss serve session {sid}" for key in keys)
+        assert client.delete(f"/api/sessions/{sid}").json() == {"deleted": sid}
+        assert client.get(f"/api/sessions/{sid}").status_code == 404
+    pins = json.loads((store / "pins.json").read_text())
+    assert not [note for note in pins.values() if sid in note]
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        assert sid not in {s["id"] for s in client.get("/api/sessions").json()["sessions"]}
