@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
         default="127.0.0.1",
         help="address to bind (default 127.0.0.1; any other needs the token)",
     )
-    p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0: any free one)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
     p.add_argument("--mesh-instance", default="prepare_mesh", help="instance providing the mesh")
     p.add_argument("--brush", default="make_brush", help="instance providing the brush")
     p.add_argument("--model", default="train", help="instance providing the model")
