@@ -52,7 +52,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from stages.apps.sessions import Base, Job, SessionManager
+from stages.apps.sessions import MAX_WORKERS, Base, Job, SessionManager
 
 WEB = Path(__file__).with_name("web")  # the page: index.html, app.js
 THREE_DIR = Path(__file__).resolve().parents[2] / ".node" / "node_modules" / "three"
@@ -285,6 +285,7 @@ def create_app(
     *,
     token: str | None = None,
     max_body: int = MAX_BODY,
+    max_workers: int = MAX_WORKERS,
 ) -> Any:
     """The FastAPI app over `store` and the DAG file `dag`; `token` None: no token needed
     (a loopback bind)."""
@@ -320,7 +321,7 @@ def create_app(
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile (shutdown)
                 loop.call_soon_threadsafe(q.put_nowait, event)
 
-    manager = SessionManager(store, dag, base, emit)
+    manager = SessionManager(store, dag, base, emit, max_workers=max_workers)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):

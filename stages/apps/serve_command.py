@@ -35,6 +35,13 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
         help="address to bind (default 127.0.0.1; any other needs the token)",
     )
     p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
+    p.add_argument(
+        "--max-workers",
+        type=int,
+        default=4,
+        help="warm worker processes at once, one per active session, each holding its model "
+        "(default 4)",
+    )
     p.add_argument("--mesh-instance", default="prepare_mesh", help="instance providing the mesh")
     p.add_argument("--brush", default="make_brush", help="instance providing the brush")
     p.add_argument("--model", default="train", help="instance providing the model")
@@ -72,7 +79,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             None if texture == "none" else texture,
         )
         token = None if is_loopback(args.host) else secrets.token_urlsafe(24)
-        app = create_app(args.store, args.dag, base, token=token)
+        app = create_app(args.store, args.dag, base, token=token, max_workers=args.max_workers)
     except (DagError, LookupError, ValueError) as exc:
         print(f"gloss serve: error: {exc}", file=sys.stderr)
         return 2

@@ -46,6 +46,8 @@ POLL_S = 0.2  # how often a running job's pipe and progress files are read
 PIN_NOTE = "gloss serve session "
 WORKER_NOTE = "made outside a DAG run by serve_"  # pipeline/worker.py's note, our instances
 KEEP_JOBS = 1000  # finished jobs a server remembers (GET .../jobs/ID)
+MAX_WORKERS = 4  # warm worker processes at once (each holds its model in memory)
+IDLE_S = 60.0  # a session's queue thread ends after this long without jobs
 
 
 @dataclass(frozen=True)
@@ -233,6 +235,7 @@ class Worker:
         self.name = name
         self.process: Any = None
         self.conn: Any = None
+        self.used = 0.0  # time.monotonic() of its last job
 
     def ready(self) -> Any:
         """The pipe to a running child (started when there is none)."""
@@ -348,7 +351,11 @@ class SessionManager:
         dag_path: Path | str,
         base: Base,
         emit: Callable[[str, dict[str, Any]], None] | None = None,
+        max_workers: int = MAX_WORKERS,
     ):
+        if max_workers < 1:
+            raise ValueError(f"max_workers must be at least 1, got {max_workers}")
+        self.max_workers = max_workers
         self.store = store if isinstance(store, Store) else Store(store)
         self.dag_path = str(Path(dag_path).resolve())
         self.base = base
@@ -359,6 +366,8 @@ class SessionManager:
         self._queues: dict[str, queue.Queue[Job | None]] = {}
         self._threads: dict[str, threading.Thread] = {}
         self._workers: dict[str, Worker] = {}
+        self._busy_workers: set[str] = set()  # sessions whose worker runs a job now
+        self._worker_free = threading.Condition()
         self._lock = threading.RLock()
         self._closing = False
         self._load()
@@ -447,14 +456,13 @@ class SessionManager:
         job = Job(uuid.uuid4().hex[:16], sid, kind, request)
         with self._lock:
             self.jobs[job.id] = job
-            if sid not in self._queues:
-                self._queues[sid] = queue.Queue()
+            self._queues.setdefault(sid, queue.Queue()).put(job)
+            if sid not in self._threads:  # none yet, or it ended idle
                 thread = threading.Thread(
                     target=self._work, args=(sid,), daemon=True, name=f"session-{sid[:8]}"
                 )
                 self._threads[sid] = thread
                 thread.start()
-            self._queues[sid].put(job)
         self.emit(sid, job.event(position=self._queues[sid].qsize()))
         return job
 
@@ -482,7 +490,7 @@ class SessionManager:
         for sid in list(self._queues):
             self.cancel(sid)
             self._queues[sid].put(None)
-        for thread in self._threads.values():
+        for thread in list(self._threads.values()):
             thread.join(timeout=10)
         for worker in self._workers.values():
             worker.stop()
@@ -490,7 +498,14 @@ class SessionManager:
     def _work(self, sid: str) -> None:
         jobs = self._queues[sid]
         while True:
-            job = jobs.get()
+            try:
+                job = jobs.get(timeout=IDLE_S)
+            except queue.Empty:
+                with self._lock:  # submit starts a new thread once this one is gone
+                    if jobs.empty():
+                        del self._threads[sid]
+                        return
+                continue
             if job is None:
                 return
             if job.cancel.is_set():
@@ -688,13 +703,13 @@ class SessionManager:
             # under the session's note right after)
             "pinned": job.kind != "open",
         }
-        worker = self._workers.setdefault(session.id, Worker(f"gloss-serve-{session.id[:8]}"))
-        receive = worker.ready()
-        receive.send(spec)
+        worker = self._take_worker(session.id, job)
         done = False
         keys: dict[str, str] = {}
         seen: dict[str, str] = {}
         try:
+            receive = worker.ready()
+            receive.send(spec)
             while True:
                 if job.cancel.is_set():
                     raise Cancelled
@@ -740,3 +755,29 @@ class SessionManager:
         finally:
             if not done:  # cancelled, or the child died: a fresh one for the next job
                 worker.stop()
+            with self._worker_free:
+                self._busy_workers.discard(session.id)
+                self._worker_free.notify_all()
+
+    def _take_worker(self, sid: str, job: Job) -> Worker:
+        """The session's worker, marked busy. At most `max_workers` children live at once: the
+        least recently used idle one is stopped to make room, else this waits for one."""
+        with self._worker_free:
+            while True:
+                if job.cancel.is_set():
+                    raise Cancelled
+                # a busy worker counts before its process starts (outside this lock)
+                live = {s for s, w in self._workers.items() if w.process is not None}
+                live |= self._busy_workers
+                if sid in live or len(live) < self.max_workers:
+                    break
+                idle = [s for s in live if s not in self._busy_workers]
+                if idle:
+                    lru = min(idle, key=lambda s: self._workers[s].used)
+                    self._workers[lru].stop()
+                    break
+                self._worker_free.wait(timeout=POLL_S)
+            worker = self._workers.setdefault(sid, Worker(f"gloss-serve-{sid[:8]}"))
+            worker.used = time.monotonic()
+            self._busy_workers.add(sid)
+            return worker

@@ -54,7 +54,7 @@ FAST = {
     "sync_steps": 1,
     "renoise_steps": 2,
     "camera_density": 1.0,
-    "batch_targets": 16,
+    "batch_targets": 32,
     "blend_margin": 0,
     "turntable_frames": 1,
 }
@@ -124,7 +124,7 @@ def _prepared_mesh(app, sid):
 @pytest.fixture(scope="module")
 def session(served):
     """A session of the ball with a brush from a region of the view and one fill (faces A) with
-    it: (sid, texture after A, the region's faces)."""
+    it: (sid, texture after A, the region's faces, the app, its client)."""
     folder, store = served
     app = create_app(store, folder / "dag.yaml")
     with _client(app) as client:
@@ -144,32 +144,26 @@ def session(served):
         for reply in (brush, fill):
             job = _wait(client, sid, reply.json()["job"])
             assert job["state"] == "done", job
-        yield sid, _texture(client, sid), region
+        yield sid, _texture(client, sid), region, app, client  # the app stays up, its worker warm
 
 
-def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(served, session):
-    folder, store = served
-    sid, _, region = session
-    app = create_app(store, folder / "dag.yaml")
-    with _client(app) as client:
-        state = client.get(f"/api/sessions/{sid}").json()["session"]
-        assert state["brushes"] == ["region"] and state["history"][0]["brush"] == "region"
-        session = app.app.state.manager.get(sid)
-        brush = load_brush(
-            app.app.state.manager.store.output_path(session.brushes["region"].outputs["brush"])
-        )
-        assert brush.source == "view" and brush.info["faces"] == len(region)
-        reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": [0], "brush": "nope"})
-        job = _wait(client, sid, reply.json()["job"])
-        assert job["state"] == "failed" and "no brush 'nope'" in job["error"]
+def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(session):
+    sid, _, region, app, client = session
+    state = client.get(f"/api/sessions/{sid}").json()["session"]
+    assert state["brushes"] == ["region"] and state["history"][0]["brush"] == "region"
+    session = app.app.state.manager.get(sid)
+    brush = load_brush(
+        app.app.state.manager.store.output_path(session.brushes["region"].outputs["brush"])
+    )
+    assert brush.source == "view" and brush.info["faces"] == len(region)
+    reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": [0], "brush": "nope"})
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "failed" and "no brush 'nope'" in job["error"]
 
 
-def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
-    folder, store = served
-    sid, after_a, _ = session
-    app = create_app(store, folder / "dag.yaml")
+def test_fill_changes_the_selection_only_and_undo_restores_it(session):
+    sid, after_a, _, app, client = session
     with (
-        _client(app) as client,
         _ws(client, f"/api/sessions/{sid}/events") as ws,
         _ws(client, f"/api/sessions/{sid}/events") as watcher,
     ):
@@ -206,7 +200,7 @@ def test_fill_changes_the_selection_only_and_undo_restores_it(served, session):
 
 def test_a_restarted_server_keeps_the_history(served, session):
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     with _client(create_app(store, folder / "dag.yaml")) as client:
         before = client.get(f"/api/sessions/{sid}").json()["session"]
         texture = _texture(client, sid)
@@ -226,9 +220,27 @@ def test_a_restarted_server_keeps_the_history(served, session):
             assert _texture(client, sid) == texture
 
 
+def test_export_gives_glb_and_usdz_downloads(session):
+    sid, _, _, _, client = session
+    reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb", "usdz"]})
+    assert reply.status_code == 202, reply.text
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "done", job
+    export = job["result"]["export"]
+    assert job["result"]["files"] == ["ball.glb", "ball.usdz"]
+    glb = client.get(f"/api/sessions/{sid}/exports/{export}/ball.glb")
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+    usdz = client.get(f"/api/sessions/{sid}/exports/{export}/ball.usdz")
+    assert usdz.status_code == 200 and usdz.content[:2] == b"PK"  # a zip archive
+    for name in ("..%2Fsession.json", "..", ".glb", "export.json", "ball.glb%00"):
+        reply = client.get(f"/api/sessions/{sid}/exports/{export}/{name}")
+        assert reply.status_code == 404, (name, reply.text)
+        assert reply.json()["error"], name
+
+
 def test_a_cancelled_fill_leaves_the_history_and_the_next_job_runs(served, session):
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     with (
         _client(create_app(store, folder / "dag.yaml")) as client,
         _ws(client, f"/api/sessions/{sid}/events") as ws,
@@ -251,29 +263,9 @@ def test_a_cancelled_fill_leaves_the_history_and_the_next_job_runs(served, sessi
         assert _wait(client, sid, job)["state"] == "done"
 
 
-def test_export_gives_glb_and_usdz_downloads(served, session):
-    folder, store = served
-    sid, _, _ = session
-    with _client(create_app(store, folder / "dag.yaml")) as client:
-        reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb", "usdz"]})
-        assert reply.status_code == 202, reply.text
-        job = _wait(client, sid, reply.json()["job"])
-        assert job["state"] == "done", job
-        export = job["result"]["export"]
-        assert job["result"]["files"] == ["ball.glb", "ball.usdz"]
-        glb = client.get(f"/api/sessions/{sid}/exports/{export}/ball.glb")
-        assert glb.status_code == 200 and glb.content[:4] == b"glTF"
-        usdz = client.get(f"/api/sessions/{sid}/exports/{export}/ball.usdz")
-        assert usdz.status_code == 200 and usdz.content[:2] == b"PK"  # a zip archive
-        for name in ("..%2Fsession.json", "..", ".glb", "export.json", "ball.glb%00"):
-            reply = client.get(f"/api/sessions/{sid}/exports/{export}/{name}")
-            assert reply.status_code == 404, (name, reply.text)
-            assert reply.json()["error"], name
-
-
 def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     app = create_app(store, folder / "dag.yaml", max_body=4096)
     bad = [
         ("post", "/api/sessions", {"content": b"{not json", "headers": JSON}, 400, None),
@@ -475,7 +467,7 @@ def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
 
 def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     with _client(create_app(store, folder / "dag.yaml")) as client:
         page = client.get("/")
         assert page.status_code == 200 and "/static/app.js" in page.text
@@ -532,7 +524,7 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
     from selenium.webdriver.support.ui import WebDriverWait
 
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     browser = _chromium()
     try:
         with _gloss_serve(folder, store) as (base, printed):
@@ -598,7 +590,7 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
 
 def test_deleting_a_session_unpins_its_runs(served, session):
     folder, store = served
-    sid, _, _ = session
+    sid, *_ = session
     with _client(create_app(store, folder / "dag.yaml")) as client:
         keys = {s["key"] for s in client.get(f"/api/sessions/{sid}").json()["session"]["history"]}
         pins = json.loads((store / "pins.json").read_text())
@@ -609,3 +601,31 @@ def test_deleting_a_session_unpins_its_runs(served, session):
     assert not [note for note in pins.values() if sid in note]
     with _client(create_app(store, folder / "dag.yaml")) as client:
         assert sid not in {s["id"] for s in client.get("/api/sessions").json()["sessions"]}
+
+
+def test_sessions_share_a_capped_number_of_worker_processes(served, monkeypatch):
+    import stages.apps.sessions as sessions
+
+    monkeypatch.setattr(sessions, "IDLE_S", 0.5)  # a session's idle queue thread ends soon
+    folder, store = served
+    app = create_app(store, folder / "dag.yaml", max_workers=1)
+    manager = app.app.state.manager
+    with _client(app) as client:
+        created = [client.post("/api/sessions", json={"mesh": "ball"}).json() for _ in range(2)]
+        most = 0
+        while any(manager.busy(c["session"]["id"]) for c in created):
+            live = [w for w in manager._workers.values() if w.process is not None]
+            most = max(most, len(live))
+            time.sleep(0.05)
+        for c in created:
+            job = client.get(f"/api/sessions/{c['session']['id']}/jobs/{c['job']}").json()
+            assert job["state"] == "done", job
+        assert most == 1  # one child at a time: each open stopped the idle one before it
+        end = time.monotonic() + 10
+        while manager._threads and time.monotonic() < end:
+            time.sleep(0.1)
+        assert not manager._threads  # idle sessions hold no thread
+        # a new job of an idle session starts its thread again
+        sid = created[0]["session"]["id"]
+        job = _wait(client, sid, client.post(f"/api/sessions/{sid}/undo").json()["job"])
+        assert job["state"] == "failed" and job["error"] == "nothing to undo"
