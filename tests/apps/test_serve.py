@@ -239,28 +239,30 @@ def test_export_gives_glb_and_usdz_downloads(session):
 
 
 def test_a_cancelled_fill_leaves_the_history_and_the_next_job_runs(served, session):
-    folder, store = served
-    sid, *_ = session
-    with (
-        _client(create_app(store, folder / "dag.yaml")) as client,
-        _ws(client, f"/api/sessions/{sid}/events") as ws,
-    ):
+    _, store = served
+    sid, _, _, _, client = session
+    with _ws(client, f"/api/sessions/{sid}/events") as ws:
         before = ws.receive_json()["session"]
         ws.send_text(json.dumps({"type": "fill", "faces": [700, 701], "params": FAST}))
         job = ws.receive_json()["job"]
         while (event := ws.receive_json())["type"] != "runs":  # the run is keyed and starts
             assert event["type"] in ("queued", "running"), event
         (key,) = event["runs"].values()
-        ws.send_text(json.dumps({"type": "cancel", "job": job}))
-        events = _events_until(ws, job)
-        assert events[-1]["type"] == "cancelled", events
+        ws.send_text(json.dumps({"type": "undo"}))  # queued behind the fill
+        while (event := ws.receive_json())["type"] != "accepted":
+            pass
+        undo = event["job"]
+        ws.send_text(json.dumps({"type": "cancel"}))  # the running job and the queued one
+        events = _events_until(ws, undo)
+        cancelled = {e["job"] for e in events if e["type"] == "cancelled"}
+        assert cancelled == {job, undo}, events
         after = client.get(f"/api/sessions/{sid}").json()["session"]
         assert after["history"] == before["history"] and after["cursor"] == before["cursor"]
         assert not (store / "runs" / key[:2] / f"{key}.json").exists()  # nothing published
         assert client.get("/api/health").json() == {"ok": True}
-        # the cancel killed the session's worker process; the next job starts a fresh one
-        job = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]}).json()["job"]
-        assert _wait(client, sid, job)["state"] == "done"
+    # the cancel killed the session's worker process; the next job starts a fresh one
+    job = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]}).json()["job"]
+    assert _wait(client, sid, job)["state"] == "done"
 
 
 def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
