@@ -1,11 +1,12 @@
 """`gloss serve`: a local HTTP + WebSocket server for interactive texturing over a DAG's runs.
 
-    gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765]
+    gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765] [--max-workers 4]
                 [--mesh-instance I] [--model I] [--model-mesh ID] [--brush I] [--texture I|none]
 
 A session holds one mesh of the DAG, the DAG's trained model and brush, and a history of
 texture steps (`stages.apps.sessions`): every fill, brush and export is a pinned run of the
-store, the same fill stage `gloss fill` runs, and the history survives a restart.
+store, the same fill stage `gloss fill` runs, and the history survives a restart. `GET /`
+serves the page (stages/apps/web/, three.js from npm under .node/).
 
 HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
 
@@ -22,14 +23,17 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     POST   /api/sessions/{id}/cancel            {"job": ID?}: that job, or all of the session's
     GET    /api/sessions/{id}/jobs/{job}        a job's state and result
     GET    /api/sessions/{id}/texture.png       the current albedo (16-bit sRGB PNG)
+    GET    /api/sessions/{id}/alpha.png         texels a run reached (255) in it
+    GET    /api/sessions/{id}/mesh.json         the working mesh the face indices refer to
     GET    /api/sessions/{id}/exports/{n}/{file} a file of export n
     WS     /api/sessions/{id}/events            job events; takes the same operations as
                                                 {"type": "fill", ...}, and {"type": "ping"}
 
 Operations answer 202 with the job; a session runs one at a time, in order. Safety: the server
-binds to 127.0.0.1 by default; any other address needs the token printed at start, sent as
-`Authorization: Bearer TOKEN` (or `?token=TOKEN` on the WebSocket), compared in constant time.
-Bodies over `max_body` bytes are refused (413); no request names a path of the machine.
+binds to 127.0.0.1 by default and then answers loopback Host names only; any other address needs
+the token printed at start, sent as `Authorization: Bearer TOKEN` (or `?token=TOKEN`), compared
+in constant time; a browser request from another origin is refused. Bodies over `max_body`
+bytes are refused (413); no request names a path of the machine.
 
 The command itself is `stages.apps.serve_command` (so that other commands do not import FastAPI).
 """
@@ -496,6 +500,14 @@ def create_app(
         return FileResponse(
             manager.store.output_path(record) / "albedo.png", media_type="image/png"
         )
+
+    @app.get("/api/sessions/{sid}/alpha.png")
+    async def alpha(sid: str) -> FileResponse:
+        """Which texels of the current texture a run reached (8-bit, 255 = reached)."""
+        record = session_of(sid).texture_record()
+        if record is None:
+            raise RequestError(404, "the session has no texture yet: fill some faces first")
+        return FileResponse(manager.store.output_path(record) / "alpha.png", media_type="image/png")
 
     @app.get("/api/sessions/{sid}/exports/{index}/{name}")
     async def download(sid: str, index: int, name: str) -> FileResponse:

@@ -12,7 +12,7 @@ import sys
 
 SERVE_DOC = """gloss serve: interactive texturing over a DAG's runs, on HTTP and WebSocket.
 
-    gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765]
+    gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765] [--max-workers 4]
                 [--mesh-instance I] [--model I] [--model-mesh ID] [--brush I] [--texture I|none]
 
 Binds to 127.0.0.1 by default; any other address needs the token printed at start. The

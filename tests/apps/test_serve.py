@@ -483,6 +483,8 @@ def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
         mesh = client.get(f"/api/sessions/{sid}/mesh.json").json()
         state = client.get(f"/api/sessions/{sid}").json()["session"]
         assert len(mesh["faces"]) == state["faces"] and len(mesh["uv"]) == len(mesh["vertices"])
+        alpha = _pixels(client.get(f"/api/sessions/{sid}/alpha.png").content)
+        assert alpha.shape == _pixels(_texture(client, sid)).shape[:2] and alpha.max() == 255
     with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
         assert client.get("/").status_code == 200  # the page asks for the token itself
         url = f"/api/sessions/{sid}/texture.png"

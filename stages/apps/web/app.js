@@ -84,18 +84,38 @@ async function loadMesh() {
   await loadTexture();
 }
 
+async function bitmap(name) {
+  const reply = await fetch(withToken(`/api/sessions/${sid}/${name}?t=${Date.now()}`));
+  if (!reply.ok) return null;
+  // flipped: UV v = 0 is the bottom row of the image
+  return createImageBitmap(await reply.blob(), { imageOrientation: "flipY" });
+}
+
+function pixelsOf(image) {
+  const canvas = document.createElement("canvas");
+  canvas.width = image.width;
+  canvas.height = image.height;
+  const context = canvas.getContext("2d", { willReadFrequently: true });
+  context.drawImage(image, 0, 0);
+  return [canvas, context, context.getImageData(0, 0, image.width, image.height)];
+}
+
 async function loadTexture() {
-  const url = withToken(`/api/sessions/${sid}/texture.png?t=${Date.now()}`);
-  const probe = await fetch(url, { method: "GET" });
-  if (!probe.ok) {  // no texture yet: plain grey
+  const [albedo, alpha] = await Promise.all([bitmap("texture.png"), bitmap("alpha.png")]);
+  if (!albedo) {  // no texture yet: plain grey
     mesh.material = new THREE.MeshLambertMaterial({ color: 0x888888 });
     return redraw();
   }
-  const texture = new THREE.Texture(await createImageBitmap(await probe.blob(),
-                                                            { imageOrientation: "flipY" }));
-  texture.flipY = false;  // flipped by createImageBitmap (UV v = 0 is the bottom row)
+  const [canvas, context, pixels] = pixelsOf(albedo);
+  if (alpha) {  // texels no run has reached are shown grey, not black
+    const reached = pixelsOf(alpha)[2].data;
+    for (let i = 0; i < reached.length; i += 4)
+      if (reached[i] < 128) pixels.data.fill(136, i, i + 3);
+    context.putImageData(pixels, 0, 0);
+  }
+  const texture = new THREE.CanvasTexture(canvas);
+  texture.flipY = false;
   texture.colorSpace = THREE.SRGBColorSpace;
-  texture.needsUpdate = true;
   mesh.material = new THREE.MeshLambertMaterial({ map: texture });
   redraw();
 }
