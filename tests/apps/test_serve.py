@@ -549,8 +549,8 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             wait.until = _until
             wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, f"option[value='{sid}']"))
             browser.find_element(By.CSS_SELECTOR, f"option[value='{sid}']").click()
-            wait.until(lambda d: "state" in d.find_element(By.ID, "status").text)
-            time.sleep(1)  # the mesh and its texture load
+            loaded = "return document.body.dataset.loaded"
+            wait.until(lambda d: d.execute_script(loaded) == sid)  # the mesh and its texture
             browser.execute_script(
                 "document.getElementById('radius').value = '0.02';"
                 f"document.getElementById('params').value = '{json.dumps(FAST)}';"

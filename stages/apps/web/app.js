@@ -82,6 +82,7 @@ async function loadMesh() {
   selected.clear();
   showSelection();
   await loadTexture();
+  document.body.dataset.loaded = sid;  // the mesh and its texture are shown (tests wait for it)
 }
 
 async function bitmap(name) {
