@@ -331,6 +331,8 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
         ("get", f"/api/sessions/{sid}/exports/x/ball.glb", {}, 422, "index"),
         ("post", f"/api/sessions/{sid}/export", {"json": {"formats": ["exe"]}}, 422, "formats.0"),
         ("post", f"/api/sessions/{sid}/cancel", {"json": {"job": 5}}, 422, "job"),
+        ("delete", "/api/sessions/0123456789abcdef0123456789abcdef", {}, 404, "session"),
+        ("get", f"/api/sessions/{sid}/jobs/0123456789abcdef", {}, 404, "job"),
     ]
     with _client(app) as client:
         for method, url, kwargs, status, field in bad:
@@ -338,6 +340,11 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
             assert reply.status_code == status, (url, kwargs, reply.text)
             body = reply.json()
             assert body["error"] and body["field"] == field, (url, body)
+        with _ws(client, "/api/sessions/0123456789abcdef0123456789abcdef/events") as ws:
+            reply = ws.receive_json()
+            assert reply["type"] == "error" and reply["field"] == "session", reply
+            with pytest.raises(WebSocketDisconnect):
+                ws.receive_json()
         with _ws(client, f"/api/sessions/{sid}/events") as ws:
             assert ws.receive_json()["type"] == "state"
             for text, field in [
