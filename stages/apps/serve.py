@@ -423,7 +423,7 @@ def create_app(
         return {"sessions": [s.summary() for s in manager.sessions.values()]}
 
     @app.post("/api/sessions", status_code=201)
-    async def create(body: CreateSession) -> dict:
+    def create(body: CreateSession) -> dict:
         if body.mesh not in dag_file.mesh_ids:
             raise RequestError(404, f"no mesh {body.mesh!r} in {Path(dag).name}", "mesh")
         session, job = manager.create(body.mesh)
@@ -434,7 +434,7 @@ def create_app(
         return manager.state(session_of(sid))
 
     @app.delete("/api/sessions/{sid}")
-    async def delete(sid: str) -> dict:
+    def delete(sid: str) -> dict:
         session_of(sid)
         manager.delete(sid)
         return {"deleted": sid}
@@ -477,8 +477,10 @@ def create_app(
         return found.event(state=found.state)
 
     @app.get("/api/sessions/{sid}/mesh.json")
-    async def mesh(sid: str) -> dict:
-        """The working mesh the face indices of fills refer to (vertices, faces, uv)."""
+    def mesh(sid: str) -> dict:
+        """The working mesh the face indices of fills refer to (vertices, faces, uv); a plain
+        function, so FastAPI runs it in its thread pool, not in the event loop (as for create
+        and delete, which write files)."""
         session = session_of(sid)
         if not session.opened:
             raise RequestError(409, "the session is still opening: wait for its open job")
