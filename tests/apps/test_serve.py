@@ -1,0 +1,642 @@
+"""`gloss serve`: sessions over a tiny DAG (the `gloss fill` test's), through FastAPI's TestClient
+and through the real server (uvicorn in a subprocess) for the token.
+
+The fills are real runs of the fill stage with a tiny random model: what is checked is where
+the texture changes, not what it looks like."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+fastapi = pytest.importorskip("fastapi", reason="the serve extra is not installed")
+
+from fastapi.testclient import TestClient  # noqa: E402
+from starlette.websockets import WebSocketDisconnect  # noqa: E402
+
+from stages.apps.brush import load_brush  # noqa: E402
+from stages.apps.coverage import texel_map  # noqa: E402
+from stages.apps.fill import selection_from_faces  # noqa: E402
+from stages.apps.serve import create_app, three_folder  # noqa: E402
+from stages.geometry.raycast import RayCaster  # noqa: E402
+from stages.io.mesh_artifact import load_prepared  # noqa: E402
+from tests.apps.scenes import one_view, true_texture  # noqa: E402
+
+DAG = """
+name: fills
+seed: 3
+stages_package: tests.apps.stages
+meshes:
+  - id: ball
+    generate: {size: 48}
+stages:
+  prepare_mesh: {}
+  train: {}
+  views: {}
+  make_brush: {params: {source: view, patches: 4, resolution: 16, min_known: 0.5}}
+"""
+
+# A fast fill: few sampler steps and cameras, no blending margin (so that exactly the selection
+# may change), a one-frame before/after clip.
+FAST = {
+    "steps": 2,
+    "sync_steps": 1,
+    "renoise_steps": 2,
+    "camera_density": 1.0,
+    "batch_targets": 32,
+    "blend_margin": 0,
+    "turntable_frames": 1,
+}
+FACES_A = list(range(0, 24))
+FACES_B = list(range(600, 624))
+JSON = {"content-type": "application/json"}
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """(folder with dag.yaml, store path), and a slot table of its own (the runs do not wait for
+    other gloss processes of the machine)."""
+    folder = tmp_path_factory.mktemp("serve")
+    (folder / "dag.yaml").write_text(DAG)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GLOSS_SLOT_DIR", str(folder / "slots"))
+        yield folder, folder / "store"
+
+
+def _client(app):
+    return TestClient(app, base_url="http://127.0.0.1:8765")
+
+
+def _ws(client, url, **headers):
+    """A WebSocket session (the TestClient's own Host header for it is 'testserver')."""
+    return client.websocket_connect(url, headers={"Host": "127.0.0.1:8765", **headers})
+
+
+def _wait(client, sid, job, timeout=120.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        state = client.get(f"/api/sessions/{sid}/jobs/{job}").json()
+        if state["state"] not in ("queued", "running"):
+            return state
+        time.sleep(0.1)
+    raise AssertionError(f"job {job} still running after {timeout} s")
+
+
+def _texture(client, sid) -> bytes:
+    reply = client.get(f"/api/sessions/{sid}/texture.png")
+    assert reply.status_code == 200, reply.text
+    return reply.content
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)))
+
+
+def _events_until(ws, done_job, kinds=("done", "failed", "cancelled")):
+    events = []
+    while True:
+        event = ws.receive_json()
+        events.append(event)
+        if event.get("job") == done_job and event["type"] in kinds:
+            return events
+
+
+def _prepared_mesh(app, sid):
+    manager = app.app.state.manager
+    record = manager.get(sid).base_outputs["prepare_mesh"]["mesh"]
+    return load_prepared(manager.store.output_path(record)).mesh
+
+
+@pytest.fixture(scope="module")
+def session(served):
+    """A session of the ball with a brush from a region of the view and one fill (faces A) with
+    it: (sid, texture after A, the region's faces, the app, its client)."""
+    folder, store = served
+    app = create_app(store, folder / "dag.yaml")
+    with _client(app) as client:
+        reply = client.post("/api/sessions", json={"mesh": "ball"})
+        assert reply.status_code == 201, reply.text
+        sid = reply.json()["session"]["id"]
+        assert _wait(client, sid, reply.json()["job"])["state"] == "done"
+        mesh = _prepared_mesh(app, sid)
+        weights = one_view(mesh, RayCaster(mesh), true_texture(48)).face_weights
+        region = [int(f) for f in np.argsort(weights)[::-1][:40]]
+        brush = client.post(f"/api/sessions/{sid}/brush", json={"name": "region", "faces": region})
+        assert brush.status_code == 202, brush.text
+        fill = client.post(
+            f"/api/sessions/{sid}/fill", json={"faces": FACES_A, "brush": "region", "params": FAST}
+        )
+        assert fill.status_code == 202, fill.text
+        for reply in (brush, fill):
+            job = _wait(client, sid, reply.json()["job"])
+            assert job["state"] == "done", job
+        yield sid, _texture(client, sid), region, app, client  # the app stays up, its worker warm
+
+
+def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(session):
+    sid, _, region, app, client = session
+    state = client.get(f"/api/sessions/{sid}").json()["session"]
+    assert state["brushes"] == ["region"] and state["history"][0]["brush"] == "region"
+    session = app.app.state.manager.get(sid)
+    brush = load_brush(
+        app.app.state.manager.store.output_path(session.brushes["region"].outputs["brush"])
+    )
+    assert brush.source == "view" and brush.info["faces"] == len(region)
+    reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": [0], "brush": "nope"})
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "failed" and "no brush 'nope'" in job["error"]
+
+
+def test_fill_changes_the_selection_only_and_undo_restores_it(session):
+    sid, after_a, _, app, client = session
+    with (
+        _ws(client, f"/api/sessions/{sid}/events") as ws,
+        _ws(client, f"/api/sessions/{sid}/events") as watcher,
+    ):
+        assert ws.receive_json()["type"] == "state" and watcher.receive_json()["type"] == "state"
+        # fill B and an undo, sent at once: the undo waits for the fill
+        ws.send_text(json.dumps({"type": "fill", "faces": FACES_B, "params": FAST}))
+        fill = ws.receive_json()
+        assert fill["type"] == "accepted", fill
+        ws.send_text(json.dumps({"type": "undo"}))
+        events = _events_until(ws, fill["job"])
+        undo = next(e for e in events if e["type"] == "accepted")
+        kinds = [(e["type"], e.get("job")) for e in events]
+        assert ("running", fill["job"]) in kinds and ("progress", fill["job"]) in kinds
+        assert ("running", undo["job"]) not in kinds  # queued behind the fill
+        seen = _events_until(watcher, fill["job"])  # a second client sees the same events
+        assert next(e for e in seen if e.get("type") == "done")["job"] == fill["job"]
+        assert _wait(client, sid, undo["job"])["state"] == "done"
+        # undo restores the texture after A byte for byte; redo gives B back
+        assert _texture(client, sid) == after_a
+        redo = client.post(f"/api/sessions/{sid}/redo").json()["job"]
+        assert _wait(client, sid, redo)["state"] == "done"
+        after_b = _texture(client, sid)
+
+        # B changed texels of its own faces and nothing else
+        a, b = _pixels(after_a), _pixels(after_b)
+        mesh = _prepared_mesh(app, sid)
+        selection = selection_from_faces(texel_map(mesh, a.shape[0]), np.array(FACES_B))
+        changed = np.any(a != b, axis=-1)
+        assert changed.any() and changed[selection].mean() > 0.5
+        assert not changed[~selection].any(), f"{changed[~selection].sum()} texels outside"
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert state["cursor"] == 2 and state["steps"] == 2 and state["can_undo"]
+
+
+def test_a_restarted_server_keeps_the_history(served, session):
+    folder, store = served
+    sid, *_ = session
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        before = client.get(f"/api/sessions/{sid}").json()["session"]
+        texture = _texture(client, sid)
+    with _client(create_app(store, folder / "dag.yaml")) as client:  # a new server
+        listed = {s["id"]: s for s in client.get("/api/sessions").json()["sessions"]}
+        assert listed[sid] == before and _texture(client, sid) == texture
+        pins = json.loads((store / "pins.json").read_text())
+        assert all(step["key"] in pins for step in before["history"])
+        if before["cursor"]:
+            job = client.post(f"/api/sessions/{sid}/undo").json()["job"]
+            assert _wait(client, sid, job)["state"] == "done"
+            assert client.get(f"/api/sessions/{sid}").json()["session"]["cursor"] == (
+                before["cursor"] - 1
+            )
+            job = client.post(f"/api/sessions/{sid}/redo").json()["job"]
+            assert _wait(client, sid, job)["state"] == "done"
+            assert _texture(client, sid) == texture
+
+
+def test_export_gives_glb_and_usdz_downloads(session):
+    sid, _, _, _, client = session
+    reply = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb", "usdz"]})
+    assert reply.status_code == 202, reply.text
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "done", job
+    export = job["result"]["export"]
+    assert job["result"]["files"] == ["ball.glb", "ball.usdz"]
+    glb = client.get(f"/api/sessions/{sid}/exports/{export}/ball.glb")
+    assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+    usdz = client.get(f"/api/sessions/{sid}/exports/{export}/ball.usdz")
+    assert usdz.status_code == 200 and usdz.content[:2] == b"PK"  # a zip archive
+    for name in ("..%2Fsession.json", "..", ".glb", "export.json", "ball.glb%00"):
+        reply = client.get(f"/api/sessions/{sid}/exports/{export}/{name}")
+        assert reply.status_code == 404, (name, reply.text)
+        assert reply.json()["error"], name
+
+
+def test_a_cancelled_fill_leaves_the_history_and_the_next_job_runs(served, session):
+    _, store = served
+    sid, _, _, _, client = session
+    with _ws(client, f"/api/sessions/{sid}/events") as ws:
+        before = ws.receive_json()["session"]
+        ws.send_text(json.dumps({"type": "fill", "faces": [700, 701], "params": FAST}))
+        job = ws.receive_json()["job"]
+        while (event := ws.receive_json())["type"] != "runs":  # the run is keyed and starts
+            assert event["type"] in ("queued", "running"), event
+        (key,) = event["runs"].values()
+        ws.send_text(json.dumps({"type": "undo"}))  # queued behind the fill
+        while (event := ws.receive_json())["type"] != "accepted":
+            pass
+        undo = event["job"]
+        ws.send_text(json.dumps({"type": "cancel"}))  # the running job and the queued one
+        events = _events_until(ws, undo)
+        cancelled = {e["job"] for e in events if e["type"] == "cancelled"}
+        assert cancelled == {job, undo}, events
+        after = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert after["history"] == before["history"] and after["cursor"] == before["cursor"]
+        assert not (store / "runs" / key[:2] / f"{key}.json").exists()  # nothing published
+        assert client.get("/api/health").json() == {"ok": True}
+    # the cancel killed the session's worker process; the next job starts a fresh one
+    job = client.post(f"/api/sessions/{sid}/export", json={"formats": ["glb"]}).json()["job"]
+    assert _wait(client, sid, job)["state"] == "done"
+
+
+def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
+    folder, store = served
+    sid, *_ = session
+    app = create_app(store, folder / "dag.yaml", max_body=4096)
+    bad = [
+        ("post", "/api/sessions", {"content": b"{not json", "headers": JSON}, 400, None),
+        ("post", "/api/sessions", {"content": b"mesh=ball"}, 400, None),
+        ("post", "/api/sessions", {"json": [1, 2]}, 422, None),
+        ("post", "/api/sessions", {"json": {"mesh": 3}}, 422, "mesh"),
+        ("post", "/api/sessions", {"json": {"mesh": "nope"}}, 404, "mesh"),
+        ("post", "/api/sessions", {"json": {"mesh": "ball", "x": 1}}, 422, "x"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": "all"}}, 422, "faces"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": [1, -2]}}, 422, "faces.1"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": []}}, 422, "faces"),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": [0, 99999]}}, 422, "faces.1"),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"blend_margin": -1}}},
+            422,
+            "params.blend_margin",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"uv_mask": "/etc/passwd"}}},
+            422,
+            "params.uv_mask",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "params": {"nope": 1}}},
+            422,
+            "params.nope",
+        ),
+        (
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"json": {"faces": [0], "brush": "../x"}},
+            422,
+            "brush",
+        ),
+        ("post", f"/api/sessions/{sid}/fill", {"json": {"faces": list(range(5000))}}, 413, None),
+        (  # a chunked body with no length
+            "post",
+            f"/api/sessions/{sid}/fill",
+            {"content": iter([b'{"faces": [' + b"1, " * 3000 + b"1]}"]), "headers": JSON},
+            413,
+            None,
+        ),
+        (
+            "post",
+            "/api/sessions/0123456789abcdef0123456789abcdef/fill",
+            {"json": {"faces": [0]}},
+            404,
+            "session",
+        ),
+        ("get", "/api/sessions/..%2F..%2Fpins.json", {}, 404, None),
+        ("get", "/api/sessions/..", {}, 404, None),
+        ("get", "/api/sessions/%2e%2e", {}, 404, "session"),
+        ("get", "/api/sessions/" + "a" * 5000, {}, 404, "session"),
+        ("get", f"/api/sessions/{sid}/exports/99/ball.glb", {}, 404, "index"),
+        ("get", f"/api/sessions/{sid}/exports/x/ball.glb", {}, 422, "index"),
+        ("post", f"/api/sessions/{sid}/export", {"json": {"formats": ["exe"]}}, 422, "formats.0"),
+        ("post", f"/api/sessions/{sid}/cancel", {"json": {"job": 5}}, 422, "job"),
+        ("delete", "/api/sessions/0123456789abcdef0123456789abcdef", {}, 404, "session"),
+        ("get", f"/api/sessions/{sid}/jobs/0123456789abcdef", {}, 404, "job"),
+    ]
+    with _client(app) as client:
+        for method, url, kwargs, status, field in bad:
+            reply = getattr(client, method)(url, **kwargs)
+            assert reply.status_code == status, (url, kwargs, reply.text)
+            body = reply.json()
+            assert body["error"] and body["field"] == field, (url, body)
+        with _ws(client, "/api/sessions/0123456789abcdef0123456789abcdef/events") as ws:
+            reply = ws.receive_json()
+            assert reply["type"] == "error" and reply["field"] == "session", reply
+            with pytest.raises(WebSocketDisconnect):
+                ws.receive_json()
+        with _ws(client, f"/api/sessions/{sid}/events") as ws:
+            assert ws.receive_json()["type"] == "state"
+            for text, field in [
+                ("{oops", None),
+                ("[1, 2]", None),
+                (json.dumps({"type": "explode"}), None),
+                (json.dumps({"type": "fill"}), "fill.faces"),
+                (json.dumps({"type": "fill", "faces": ["a"]}), "fill.faces.0"),
+                (json.dumps({"type": "cancel", "job": "../../x"}), "cancel.job"),
+                ("x" * 5000, None),
+            ]:
+                ws.send_text(text)
+                reply = ws.receive_json()
+                assert reply["type"] == "error" and reply["error"], (text, reply)
+                assert reply["field"] == field, (text, reply)
+            ws.send_bytes(b"\x00\xff")
+            assert ws.receive_json()["error"].startswith("send messages as JSON text")
+            ws.send_text(json.dumps({"type": "ping"}))
+            assert ws.receive_json() == {"type": "pong"}
+        assert client.get("/api/health").json() == {"ok": True}
+        # random bodies (seeded) to every operation of an unknown session: all refused, no 5xx
+        rng = np.random.default_rng(0)
+        nobody = "f" * 32
+        for _ in range(60):
+            body = _random_json(rng, depth=3)
+            for url in ("/api/sessions", *(f"/api/sessions/{nobody}/{op}" for op in OPS)):
+                if url == "/api/sessions" and isinstance(body, dict) and body.get("mesh"):
+                    continue
+                reply = client.post(url, content=json.dumps(body), headers=JSON)
+                assert 400 <= reply.status_code < 500, (url, body, reply.text)
+            raw = bytes(rng.integers(0, 256, int(rng.integers(1, 64)), dtype=np.uint8))
+            reply = client.post(f"/api/sessions/{nobody}/fill", content=raw, headers=JSON)
+            assert 400 <= reply.status_code < 500, (raw, reply.text)
+        # no DNS rebinding, no other web page driving the server
+        assert client.get("/api/health", headers={"Host": "evil.example"}).status_code == 403
+        evil = {"Origin": "http://evil.example"}
+        assert client.post(f"/api/sessions/{sid}/undo", headers=evil).status_code == 403
+        url = f"/api/sessions/{sid}/events"
+        with pytest.raises(WebSocketDisconnect), _ws(client, url, Origin=evil["Origin"]):
+            pass
+        same = {"Origin": "http://127.0.0.1:8765"}
+        assert client.get("/api/health", headers=same).json() == {"ok": True}
+    with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
+        assert client.get("/api/health").status_code == 401
+        assert (
+            client.get("/api/health", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        )
+        assert client.get("/api/health", headers={"Authorization": "Bearer s3cret"}).json() == {
+            "ok": True
+        }
+
+
+OPS = ("fill", "brush", "export", "undo", "redo", "cancel")
+KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "x")
+
+
+def _random_json(rng, depth):
+    """A random JSON value: numbers, strings, lists and objects with the requests' keys."""
+    kind = int(rng.integers(0, 6 if depth else 4))
+    if kind == 0:
+        return int(rng.integers(-(2**40), 2**40))
+    if kind == 1:
+        return ["", "ball", "../../etc/passwd", "\u0000", "x" * 300, "fill"][int(rng.integers(6))]
+    if kind == 2:
+        return [None, True, 1.5e308, -0.0][int(rng.integers(4))]
+    if kind == 3:
+        return []
+    if kind == 4:
+        return [_random_json(rng, depth - 1) for _ in range(int(rng.integers(1, 4)))]
+    return {str(rng.choice(KEYS)): _random_json(rng, depth - 1) for _ in range(rng.integers(1, 4))}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _gloss_serve(folder, store, host="127.0.0.1"):
+    """The real server (`gloss serve`, uvicorn) in a subprocess: (base URL, its first lines)."""
+    import httpx
+
+    port = _free_port()
+    argv = ["serve", "--dag", str(folder / "dag.yaml"), "--store", str(store), "--host", host]
+    server = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", *argv, "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        cwd=ROOT,
+    )
+    lines: list[str] = []  # all it prints, read as it comes (a full pipe would block it)
+    reader = threading.Thread(target=lambda: lines.extend(server.stdout), daemon=True)
+    reader.start()
+    try:
+        base = f"http://127.0.0.1:{port}"
+        end = time.monotonic() + 30
+        while True:
+            try:
+                httpx.get(f"{base}/", timeout=2)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < end and server.poll() is None, "".join(lines)
+                time.sleep(0.2)
+        yield base, lines
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
+    import httpx
+
+    folder, store = served
+    with _gloss_serve(folder, store, host="0.0.0.0") as (base, lines):
+        end = time.monotonic() + 10
+        while len(lines) < 3 and time.monotonic() < end:
+            time.sleep(0.05)
+        assert "not a loopback address" in lines[0], lines
+        token = lines[1].split("Bearer ", 1)[1].strip()
+        assert f"#token={token}" in lines[2]  # the page's address carries it
+        reply = httpx.get(f"{base}/api/health", timeout=5)
+        assert reply.status_code == 401 and reply.json()["field"] == "token"
+        ok = httpx.get(f"{base}/api/health", headers={"Authorization": f"Bearer {token}"})
+        assert ok.json() == {"ok": True}
+
+
+def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
+    folder, store = served
+    sid, *_ = session
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        page = client.get("/")
+        assert page.status_code == 200 and "/static/app.js" in page.text
+        assert "importmap" in page.text and client.get("/static/app.js").status_code == 200
+        three = client.get("/static/three/build/three.module.js")
+        if three_folder() is None:
+            assert three.status_code == 404 and "make setup" in three.json()["error"]
+        else:
+            assert three.status_code == 200 and "REVISION" in three.text
+        assert client.get("/static/three/../../pins.json").status_code == 404
+        mesh = client.get(f"/api/sessions/{sid}/mesh.json").json()
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert len(mesh["faces"]) == state["faces"] and len(mesh["uv"]) == len(mesh["vertices"])
+        alpha = _pixels(client.get(f"/api/sessions/{sid}/alpha.png").content)
+        assert alpha.shape == _pixels(_texture(client, sid)).shape[:2] and alpha.max() == 255
+    with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
+        assert client.get("/").status_code == 200  # the page asks for the token itself
+        url = f"/api/sessions/{sid}/texture.png"
+        assert client.get(url).status_code == 401
+        assert client.get(f"{url}?token=s3cret").status_code == 200
+
+
+def _chromium():
+    """Headless Debian chromium through selenium, drawing WebGL with SwiftShader; skips the test
+    when either is missing (`make setup` installs both)."""
+    import shutil
+
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
+    from selenium.webdriver.chrome.service import Service
+
+    driver, browser = shutil.which("chromedriver"), shutil.which("chromium")
+    if driver is None or browser is None:
+        pytest.skip("Debian chromium and chromium-driver are not installed")
+    if three_folder() is None:
+        pytest.skip("three.js is not installed (npm)")
+    options = webdriver.ChromeOptions()
+    options.binary_location = browser
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-dev-shm-usage",
+        "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader",
+        "--window-size=900,700",
+    ):
+        options.add_argument(arg)
+    return webdriver.Chrome(service=Service(driver), options=options)
+
+
+def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session):
+    import httpx
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    folder, store = served
+    sid, *_ = session
+    browser = _chromium()
+    try:
+        with _gloss_serve(folder, store) as (base, printed):
+            before = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            browser.get(f"{base}/")
+            wait = WebDriverWait(browser, 90, poll_frequency=0.2)
+            until = wait.until
+
+            def _until(condition):  # on a timeout, say what the page's status shows
+                try:
+                    return until(condition)
+                except TimeoutException:
+                    status = browser.find_element(By.ID, "status").text
+                    raise AssertionError(
+                        f"page status:\n{status}\nserver:\n{''.join(printed)}"
+                    ) from None
+
+            wait.until = _until
+            wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, f"option[value='{sid}']"))
+            browser.find_element(By.CSS_SELECTOR, f"option[value='{sid}']").click()
+            loaded = "return document.body.dataset.loaded"
+            wait.until(lambda d: d.execute_script(loaded) == sid)  # the mesh and its texture
+            browser.execute_script(
+                "document.getElementById('radius').value = '0.02';"
+                f"document.getElementById('params').value = '{json.dumps(FAST)}';"
+            )
+            canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
+            (
+                ActionChains(browser)
+                .key_down(Keys.SHIFT)
+                .move_to_element(canvas)
+                .click_and_hold()
+                .move_by_offset(25, 10)
+                .release()
+                .key_up(Keys.SHIFT)
+                .perform()
+            )
+            count = int(browser.find_element(By.ID, "count").text)
+            assert count > 0, "shift + drag selected no face"
+            browser.find_element(By.ID, "fill").click()
+            wait.until(lambda d: "fill done" in d.find_element(By.ID, "status").text)
+            filled = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert filled["cursor"] == before["cursor"] + 1
+            assert filled["history"][-1]["faces"] == count
+            assert browser.find_element(By.ID, "count").text == "0"  # the selection clears
+            browser.find_element(By.ID, "undo").click()
+            wait.until(lambda d: "undo done" in d.find_element(By.ID, "status").text)
+            state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert state["cursor"] == before["cursor"] and state["can_redo"]
+            browser.find_element(By.ID, "export").click()
+            link = wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#download a"))[0]
+            glb = httpx.get(link.get_attribute("href"))
+            assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+            errors = [
+                e
+                for e in browser.get_log("browser")
+                if e["level"] == "SEVERE" and "favicon" not in e["message"]
+            ]
+            assert not errors, errors
+    finally:
+        browser.quit()
+
+
+def test_deleting_a_session_unpins_its_runs(served, session):
+    folder, store = served
+    sid, *_ = session
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        keys = {s["key"] for s in client.get(f"/api/sessions/{sid}").json()["session"]["history"]}
+        pins = json.loads((store / "pins.json").read_text())
+        assert keys and all(pins[key] == f"gloss serve session {sid}" for key in keys)
+        assert client.delete(f"/api/sessions/{sid}").json() == {"deleted": sid}
+        assert client.get(f"/api/sessions/{sid}").status_code == 404
+    pins = json.loads((store / "pins.json").read_text())
+    assert not [note for note in pins.values() if sid in note]
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        assert sid not in {s["id"] for s in client.get("/api/sessions").json()["sessions"]}
+
+
+def test_sessions_share_a_capped_number_of_worker_processes(served, monkeypatch):
+    import stages.apps.sessions as sessions
+
+    monkeypatch.setattr(sessions, "IDLE_S", 0.5)  # a session's idle queue thread ends soon
+    folder, store = served
+    app = create_app(store, folder / "dag.yaml", max_workers=1)
+    manager = app.app.state.manager
+    with _client(app) as client:
+        created = [client.post("/api/sessions", json={"mesh": "ball"}).json() for _ in range(2)]
+        most = 0
+        while any(manager.busy(c["session"]["id"]) for c in created):
+            live = [w for w in manager._workers.values() if w.process is not None]
+            most = max(most, len(live))
+            time.sleep(0.05)
+        for c in created:
+            job = client.get(f"/api/sessions/{c['session']['id']}/jobs/{c['job']}").json()
+            assert job["state"] == "done", job
+        assert most == 1  # one child at a time: each open stopped the idle one before it
+        end = time.monotonic() + 10
+        while manager._threads and time.monotonic() < end:
+            time.sleep(0.1)
+        assert not manager._threads  # idle sessions hold no thread
+        # a new job of an idle session starts its thread again
+        sid = created[0]["session"]["id"]
+        job = _wait(client, sid, client.post(f"/api/sessions/{sid}/undo").json()["job"])
+        assert job["state"] == "failed" and job["error"] == "nothing to undo"
