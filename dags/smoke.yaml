@@ -1,7 +1,7 @@
 # The main job (`make demo`) and CI's end-to-end check: a small procedural urchin from nothing
 # to a completed, evaluated and exported texture, with smoke-sized settings (256^2 texture,
 # 24 views at 128 px, 32 px patches, a 300-step fine-tune of the shipped base model, one test
-# view).
+# view), and a brush from the first view for `gloss fill` and `gloss serve`.
 name: smoke
 seed: 0
 meshes:
@@ -19,5 +19,6 @@ stages:
   train:   # a short fine-tune of the shipped base model (stages/model/base/)
     params: {steps: 300, lr: 0.0003, eval_every: 100, checkpoint_every: 100, eval_batches: 2}
   complete: {}
+  make_brush: {params: {resolution: 32}}   # the brush of `gloss fill` and `gloss serve`
   evaluate: {params: {patches: 24, patch_resolution: 128, turntable_frames: 12}}
   export: {}

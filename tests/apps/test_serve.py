@@ -589,6 +589,11 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             link = wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#download a"))[0]
             glb = httpx.get(link.get_attribute("href"))
             assert glb.status_code == 200 and glb.content[:4] == b"glTF"
+            # an address with #session=ID opens that session with no click
+            browser.get("about:blank")
+            browser.get(f"{base}/#session={sid}")
+            wait.until(lambda d: d.execute_script(loaded) == sid)
+            assert browser.find_element(By.ID, "sessions").get_attribute("value") == sid
             errors = [
                 e
                 for e in browser.get_log("browser")

@@ -3,7 +3,9 @@
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
-const token = new URLSearchParams(location.hash.slice(1)).get("token");
+// The address's fragment may carry the token and a session to open: #token=...&session=ID
+const fragment = new URLSearchParams(location.hash.slice(1));
+const token = fragment.get("token");
 const $ = (id) => document.getElementById(id);
 const withToken = (url) => (token ? `${url}${url.includes("?") ? "&" : "?"}token=${token}` : url);
 
@@ -248,5 +250,7 @@ async function listSessions(chosen) {
 (async () => {
   const { meshes } = await api("GET", "/api/meshes");
   $("meshes").innerHTML = meshes.map((m) => `<option>${m}</option>`).join("");
-  await listSessions();
+  const wanted = fragment.get("session");
+  await listSessions(wanted);
+  if (wanted) await open(wanted);
 })().catch((e) => status(`error: ${e.message}`));
