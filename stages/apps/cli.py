@@ -46,6 +46,20 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
     selection = p.add_mutually_exclusive_group(required=True)
     selection.add_argument("--faces", type=Path, help="text file of face indices")
     selection.add_argument("--uv-mask", type=Path, help="UV-space mask image, white = fill")
+    add_instance_arguments(p, texture="instance whose texture to fill")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="another fill parameter, e.g. --set blend_margin=8 (value as YAML)",
+    )
+    p.set_defaults(fn=cmd_fill)
+
+
+def add_instance_arguments(p: argparse.ArgumentParser, texture: str) -> None:
+    """The flags naming the DAG instances that provide the mesh, brush, model and texture (shared
+    by `gloss fill` and `gloss serve`); `texture` says what the texture instance is for."""
     p.add_argument(
         "--mesh-instance",
         default="prepare_mesh",
@@ -58,17 +72,8 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
     p.add_argument("--model-mesh", help="take the model trained on this mesh (transfer)")
     p.add_argument(
         "--texture",
-        help="instance whose texture to fill, or 'none' (default: "
-        "complete when the DAG has it, else none)",
+        help=f"{texture}, or 'none' (default: complete when the DAG has it, else none)",
     )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="another fill parameter, e.g. --set blend_margin=8 (value as YAML)",
-    )
-    p.set_defaults(fn=cmd_fill)
 
 
 def cmd_fill(args: argparse.Namespace) -> int:

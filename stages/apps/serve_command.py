@@ -10,6 +10,8 @@ import argparse
 import secrets
 import sys
 
+from stages.apps.cli import add_instance_arguments
+
 SERVE_DOC = """gloss serve: interactive texturing over a DAG's runs, on HTTP and WebSocket.
 
     gloss serve --dag DAG [--store PATH] [--host 127.0.0.1] [--port 8765] [--max-workers 4]
@@ -42,15 +44,7 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
         help="warm worker processes at once, one per active session, each holding its model "
         "(default 4)",
     )
-    p.add_argument("--mesh-instance", default="prepare_mesh", help="instance providing the mesh")
-    p.add_argument("--brush", default="make_brush", help="instance providing the brush")
-    p.add_argument("--model", default="train", help="instance providing the model")
-    p.add_argument("--model-mesh", help="take the model trained on this mesh (transfer)")
-    p.add_argument(
-        "--texture",
-        help="instance whose texture sessions start from, or 'none' "
-        "(default: complete when the DAG has it, else none)",
-    )
+    add_instance_arguments(p, texture="instance whose texture sessions start from")
     p.set_defaults(fn=cmd_serve)
 
 
