@@ -1,4 +1,4 @@
-"""`gloss serve` responsiveness: a real server (uvicorn, in its own process) over a fresh store.
+"""`gloss serve` responsiveness: a real server (uvicorn, in its own process) over a store.
 
 Opens a session, then fills about `--fraction` of the mesh's faces (a patch around one face)
 while `--clients` clients each hold the session's WebSocket and send a trivial request
@@ -6,11 +6,14 @@ while `--clients` clients each hold the session's WebSocket and send a trivial r
 to its first progress event and to its `done` event, the p50 / p95 latency of the trivial
 requests while the fill ran, and how many clients saw the fill finish, as one JSON line.
 
-    python bench/serve.py [--dag DAG --mesh ID] [--fraction 0.1] [--clients 4] [--interval 0.25]
-                          [--params JSON]
+    python bench/serve.py [--dag DAG --mesh ID] [--store PATH] [--fraction 0.1] [--clients 4]
+                          [--interval 0.25] [--params JSON]
 
-Without --dag it uses the tiny DAG of the tests (a 1200-face ball, a random tiny model) with
-few sampler steps, so it measures the server and the run machinery more than the model.
+Without --store the store is a fresh temporary one (with `--store`, e.g. make demo's `artifacts`,
+the session opens from its runs, and a fill it has made before is restored: `fill_computed` is
+then false). Without --dag it uses the tiny DAG of the tests (a 1200-face
+ball, a random tiny model) with few sampler steps, so it measures the server and the run
+machinery more than the model.
 """
 
 from __future__ import annotations
@@ -82,6 +85,9 @@ def main() -> None:
         "--interval", type=float, default=0.25, help="seconds between a client's trivial requests"
     )
     ap.add_argument("--params", help="fill parameters as JSON (default: few steps on the tiny DAG)")
+    ap.add_argument(
+        "--store", type=Path, help="store to serve (default: a fresh one; e.g. make demo's)"
+    )
     args = ap.parse_args()
     params = json.loads(args.params) if args.params else ({} if args.dag else TINY_PARAMS)
 
@@ -102,7 +108,7 @@ def main() -> None:
                 "--dag",
                 str(dag),
                 "--store",
-                str(root / "store"),
+                str(args.store or root / "store"),
                 "--port",
                 str(port),
             ],
@@ -136,6 +142,7 @@ def main() -> None:
             saw_done = [False] * args.clients
             fill_done = threading.Event()
             first_progress: list[float] = []
+            computed: list[int] = []  # runs the fill computes (none: restored from the store)
             t0 = [0.0]
 
             def watch(i: int) -> None:
@@ -146,6 +153,8 @@ def main() -> None:
                         event = json.loads(ws.recv(timeout=600))
                         if event.get("kind") != "fill":
                             continue
+                        if event["type"] == "runs":
+                            computed.append(len(event["runs"]))
                         if event["type"] == "progress" and not first_progress:
                             first_progress.append(time.perf_counter() - t0[0])
                         if event["type"] in ("done", "failed", "cancelled"):
@@ -192,6 +201,7 @@ def main() -> None:
         "open_s": round(open_s, 2),
         "first_progress_s": round(first_progress[0], 2) if first_progress else None,
         "fill_done_s": round(done_s, 2),
+        "fill_computed": bool(computed and max(computed)),  # false: a cache hit, not a fill
         "trivial_requests": len(latencies),
         "trivial_p50_ms": round(float(np.percentile(ms, 50)), 1) if len(ms) else None,
         "trivial_p95_ms": round(float(np.percentile(ms, 95)), 1) if len(ms) else None,
