@@ -7,7 +7,7 @@ to its first progress event and to its `done` event, the p50 / p95 latency of th
 requests while the fill ran, and how many clients saw the fill finish, as one JSON line.
 
     python bench/serve.py [--dag DAG --mesh ID] [--store PATH] [--fraction 0.1] [--clients 4]
-                          [--interval 0.25] [--params JSON]
+                          [--interval 0.25] [--params JSON] [--pause SECONDS]
 
 Without --store the store is a fresh temporary one (with `--store`, e.g. make demo's `artifacts`,
 the session opens from its runs, and a fill it has made before is restored: `fill_computed` is
@@ -86,6 +86,12 @@ def main() -> None:
     )
     ap.add_argument("--params", help="fill parameters as JSON (default: few steps on the tiny DAG)")
     ap.add_argument(
+        "--pause",
+        type=float,
+        default=0.0,
+        help="seconds between the session's opening and the fill (an artist selecting faces)",
+    )
+    ap.add_argument(
         "--store", type=Path, help="store to serve (default: a fresh one; e.g. make demo's)"
     )
     args = ap.parse_args()
@@ -134,6 +140,7 @@ def main() -> None:
             if opened["state"] != "done":
                 raise SystemExit(f"opening the session failed: {opened.get('error')}")
             open_s = time.perf_counter() - start
+            time.sleep(args.pause)  # an artist selecting faces
             faces = _patch(client.get(f"{base}/api/sessions/{sid}/mesh.json").json(), args.fraction)
 
             # 2. clients: a WebSocket each, and trivial requests in a loop while the fill runs
@@ -199,6 +206,7 @@ def main() -> None:
         "dag": str(args.dag or "tests' tiny DAG"),
         "faces": len(faces),
         "open_s": round(open_s, 2),
+        "pause_s": args.pause,
         "first_progress_s": round(first_progress[0], 2) if first_progress else None,
         "fill_done_s": round(done_s, 2),
         "fill_computed": bool(computed and max(computed)),  # false: a cache hit, not a fill

@@ -204,12 +204,25 @@ def serve_jobs(conn: Any) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the server, which stops this
+    warm = False
     while True:
+        if not warm and not conn.poll(0.05):  # idle: import what a fill needs before one comes
+            _warm_up()
+            warm = True
         try:
             job = conn.recv()
         except (EOFError, OSError):
             return
         run_job(job, conn)
+
+
+def _warm_up() -> None:
+    """Import the modules a fill runs with (torch, the model and the fill application: about
+    2 s), so that an artist's first fill does not wait for them."""
+    import importlib
+
+    for module in ("torch", "stages.model.unet", "stages.apps.inpaint", "stages.apps.fill"):
+        importlib.import_module(module)
 
 
 def run_job(job: dict[str, Any], conn: Any) -> None:
