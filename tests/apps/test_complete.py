@@ -207,18 +207,26 @@ class _Recorder(OracleDenoiser):
         return super().encode_conditions(conditions)
 
 
-@pytest.mark.parametrize("prior", ["surface", "geometry"])
-def test_the_targets_holes_show_the_pools_prior_texture_or_else_the_geometry_prior(ball, prior):
-    s = ball
+def _first_batch(s, surface_features: bool = False):
+    """The ball's completion plan, its first batch and cameras, a recording model registered on
+    them, and a 16-patch brush from the view."""
     plan = plan_completion(s.mesh, s.caster, s.texels, s.view.alpha, np.random.default_rng(0),
                            SETTINGS)
     batch = plan.batches[0]
     cameras = [plan.cameras.cameras[c] for c in batch]
     model = _Recorder(OBJECTIVE)
+    model.config = dataclasses.replace(model.config, surface_features=surface_features)
     model.register(s.mesh, s.caster, cameras, s.texture)
     brush = brush_from_view(s.mesh, s.caster, s.view.texture, s.view.alpha, s.view.face_weights,
                             s.view.image, np.random.default_rng(1),
                             PatchSampling(count=16, resolution=PATCH))
+    return plan, batch, cameras, model, brush
+
+
+@pytest.mark.parametrize("prior", ["surface", "geometry"])
+def test_the_targets_holes_show_the_pools_prior_texture_or_else_the_geometry_prior(ball, prior):
+    s = ball
+    plan, batch, cameras, model, brush = _first_batch(s)
     red = np.zeros_like(s.texture)
     red[..., 0] = 0.9
     pool = reference_pool(brush, prior_texture=red if prior == "surface" else None)
@@ -244,16 +252,7 @@ def test_the_targets_holes_show_the_pools_prior_texture_or_else_the_geometry_pri
 
 def test_a_features_model_sees_the_features_of_targets_and_references(ball):
     s = ball
-    plan = plan_completion(s.mesh, s.caster, s.texels, s.view.alpha, np.random.default_rng(0),
-                           SETTINGS)
-    batch = plan.batches[0]
-    cameras = [plan.cameras.cameras[c] for c in batch]
-    model = _Recorder(OBJECTIVE)
-    model.config = dataclasses.replace(model.config, surface_features=True)
-    model.register(s.mesh, s.caster, cameras, s.texture)
-    brush = brush_from_view(s.mesh, s.caster, s.view.texture, s.view.alpha, s.view.face_weights,
-                            s.view.image, np.random.default_rng(1),
-                            PatchSampling(count=16, resolution=PATCH))
+    plan, batch, cameras, model, brush = _first_batch(s, surface_features=True)
     features = conditioning_features(s.mesh)
 
     def run(brush=brush, features=features):
