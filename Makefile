@@ -7,6 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.setup-stamp
 EGL_PACKAGES := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2
 BROWSER_PACKAGES := chromium chromium-driver
+BLENDER_PACKAGES := blender xvfb xauth
 
 .PHONY: setup demo test base-model
 setup: $(STAMP)
@@ -22,6 +23,12 @@ $(STAMP): pyproject.toml Makefile
 	  $$SUDO apt-get install -y -qq $(BROWSER_PACKAGES) >/dev/null 2>&1 || \
 	  { $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $(BROWSER_PACKAGES) >/dev/null; } || \
 	  echo "chromium not installed: the gloss serve browser test will be skipped"; fi
+	@# The Blender add-on's test drives Debian's Blender headless (best effort: skipped without
+	@# it); xvfb lets scripts/blender_panel.py take the panel's picture.
+	if ! command -v blender >/dev/null || ! command -v xvfb-run >/dev/null; then \
+	  SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
+	  $$SUDO apt-get install -y -qq --no-install-recommends $(BLENDER_PACKAGES) >/dev/null 2>&1 || \
+	  echo "Blender not installed: the Blender add-on test will be skipped"; fi
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -e '.[dev,sd,ray,llm,serve]'

@@ -21,7 +21,7 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     POST   /api/sessions/{id}/export            {"formats": ["glb" | "usdz"]}
     POST   /api/sessions/{id}/undo | /redo      queued like the others
     POST   /api/sessions/{id}/cancel            {"job": ID?}: that job, or all of the session's
-    GET    /api/sessions/{id}/jobs/{job}        a job's state and result
+    GET    /api/sessions/{id}/jobs/{job}        a job's state, its last progress and its result
     GET    /api/sessions/{id}/texture.png       the current albedo (16-bit sRGB PNG)
     GET    /api/sessions/{id}/alpha.png         texels a run reached (255) in it
     GET    /api/sessions/{id}/mesh.json         the working mesh the face indices refer to

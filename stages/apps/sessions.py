@@ -341,6 +341,7 @@ class Job:
     state: str = "queued"  # queued | running | done | failed | cancelled
     error: str | None = None
     result: dict[str, Any] | None = None
+    progress: dict[str, Any] | None = None  # the last progress event's run, desc, done, total
     cancel: threading.Event = field(default_factory=threading.Event, repr=False)
 
     def event(self, **extra: Any) -> dict[str, Any]:
@@ -351,6 +352,7 @@ class Job:
             "session": self.session,
             **({"error": self.error} if self.error else {}),
             **({"result": self.result} if self.result else {}),
+            **({"progress": self.progress} if self.progress else {}),
             **extra,
         }
 
@@ -757,14 +759,11 @@ class SessionManager:
                             progress = json.loads(text)
                         except ValueError:
                             continue
-                        self.emit(
-                            session.id,
-                            job.event(
-                                type="progress",
-                                run=node,
-                                **{k: progress.get(k) for k in ("desc", "done", "total", "left")},
-                            ),
-                        )
+                        job.progress = {
+                            "run": node,
+                            **{k: progress.get(k) for k in ("desc", "done", "total", "left")},
+                        }
+                        self.emit(session.id, job.event(type="progress", **job.progress))
         finally:
             if not done:  # cancelled, or the child died: a fresh one for the next job
                 worker.stop()

@@ -6,16 +6,9 @@ the texture changes, not what it looks like."""
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
-import os
-import socket
-import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,36 +25,9 @@ from stages.apps.serve import create_app, three_folder  # noqa: E402
 from stages.geometry.raycast import RayCaster  # noqa: E402
 from stages.io.mesh_artifact import load_prepared  # noqa: E402
 from tests.apps.scenes import one_view, true_texture  # noqa: E402
+from tests.apps.serving import DAG, FACES_A, FACES_B, FAST, gloss_serve  # noqa: E402
 
-DAG = """
-name: fills
-seed: 3
-stages_package: tests.apps.stages
-meshes:
-  - id: ball
-    generate: {size: 48}
-stages:
-  prepare_mesh: {}
-  train: {}
-  views: {}
-  make_brush: {params: {source: view, patches: 4, resolution: 16, min_known: 0.5}}
-"""
-
-# A fast fill: few sampler steps and cameras, no blending margin (so that exactly the selection
-# may change), a one-frame before/after clip.
-FAST = {
-    "steps": 2,
-    "sync_steps": 1,
-    "renoise_steps": 2,
-    "camera_density": 1.0,
-    "batch_targets": 32,
-    "blend_margin": 0,
-    "turntable_frames": 1,
-}
-FACES_A = list(range(0, 24))
-FACES_B = list(range(600, 624))
 JSON = {"content-type": "application/json"}
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -417,51 +383,11 @@ def _random_json(rng, depth):
     return {str(rng.choice(KEYS)): _random_json(rng, depth - 1) for _ in range(rng.integers(1, 4))}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextlib.contextmanager
-def _gloss_serve(folder, store, host="127.0.0.1"):
-    """The real server (`gloss serve`, uvicorn) in a subprocess: (base URL, its first lines)."""
-    import httpx
-
-    port = _free_port()
-    argv = ["serve", "--dag", str(folder / "dag.yaml"), "--store", str(store), "--host", host]
-    server = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.cli", *argv, "--port", str(port)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        cwd=ROOT,
-    )
-    lines: list[str] = []  # all it prints, read as it comes (a full pipe would block it)
-    reader = threading.Thread(target=lambda: lines.extend(server.stdout), daemon=True)
-    reader.start()
-    try:
-        base = f"http://127.0.0.1:{port}"
-        end = time.monotonic() + 30
-        while True:
-            try:
-                httpx.get(f"{base}/", timeout=2)
-                break
-            except httpx.TransportError:
-                assert time.monotonic() < end and server.poll() is None, "".join(lines)
-                time.sleep(0.2)
-        yield base, lines
-    finally:
-        server.terminate()
-        server.wait(timeout=10)
-
-
 def test_gloss_serve_off_loopback_prints_a_token_and_needs_it(served):
     import httpx
 
     folder, store = served
-    with _gloss_serve(folder, store, host="0.0.0.0") as (base, lines):
+    with gloss_serve(folder, store, host="0.0.0.0") as (base, lines):
         end = time.monotonic() + 10
         while len(lines) < 3 and time.monotonic() < end:
             time.sleep(0.05)
@@ -538,7 +464,7 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
     sid, *_ = session
     browser = _chromium()
     try:
-        with _gloss_serve(folder, store) as (base, printed):
+        with gloss_serve(folder, store) as (base, printed):
             before = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
             browser.get(f"{base}/")
             wait = WebDriverWait(browser, 90, poll_frequency=0.2)

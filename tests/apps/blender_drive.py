@@ -1,0 +1,61 @@
+"""Run inside Blender by tests/apps/test_blender_addon.py:
+
+    blender -b --factory-startup --python-exit-code 1 --python blender_drive.py -- SPEC.json
+
+Installs and enables the add-on zip, then, through its operators only: connects, opens a session
+of the mesh, makes a reference brush from the reference faces, fills the fill faces with it,
+undoes and redoes. After each step it records the bytes of the image on the object's material
+(the packed PNG), and writes them with the session id to the spec's "out" folder."""
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import bpy
+
+spec = json.loads(Path(sys.argv[sys.argv.index("--") + 1]).read_text())
+out = Path(spec["out"])
+
+
+def select(obj, faces):
+    chosen = set(faces)
+    for polygon in obj.data.polygons:
+        polygon.select = polygon.index in chosen
+
+
+def material_image(obj):
+    """(sha256 of the packed PNG, width, height), or None without an image."""
+    image = obj.active_material.node_tree.nodes["gloss_texture"].image
+    if image is None:
+        return None
+    return hashlib.sha256(image.packed_file.data).hexdigest(), *image.size
+
+
+def check(result):
+    if result != {"FINISHED"}:
+        raise SystemExit(f"operator returned {result}: {bpy.context.scene.gloss.status}")
+
+
+bpy.ops.preferences.addon_install(filepath=spec["zip"], overwrite=True)
+bpy.ops.preferences.addon_enable(module="gloss_blender")
+settings = bpy.context.scene.gloss
+settings.server = spec["server"]
+check(bpy.ops.gloss.connect())
+settings.mesh = spec["mesh"]
+settings.params = json.dumps(spec["params"])
+check(bpy.ops.gloss.open_session())
+obj = bpy.context.active_object
+record = {"session": obj["gloss_session"], "faces": len(obj.data.polygons),
+          "opened": material_image(obj)}
+select(obj, spec["reference_faces"])
+check(bpy.ops.gloss.reference(wait=True))
+select(obj, spec["fill_faces"])
+check(bpy.ops.gloss.fill(wait=True))
+record["filled"] = material_image(obj)
+record["status"] = settings.status
+check(bpy.ops.gloss.undo(wait=True))
+record["undone"] = material_image(obj)
+check(bpy.ops.gloss.redo(wait=True))
+record["redone"] = material_image(obj)
+(out / "record.json").write_text(json.dumps(record))
