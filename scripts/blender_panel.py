@@ -32,6 +32,7 @@ from pathlib import Path
 import bpy
 
 spec = json.loads(Path(sys.argv[sys.argv.index("--") + 1]).read_text())
+bpy.context.preferences.view.show_splash = False
 
 
 def work():
@@ -59,12 +60,20 @@ def work():
         space.show_region_ui = True
         space.overlay.show_floor = False
         bpy.ops.view3d.view_selected()
-    for r in area.regions:
-        if r.type == "UI":
-            try:
-                r.active_panel_category = "GLOSS"
-            except (AttributeError, TypeError):
-                pass
+    bpy.app.timers.register(open_tab, first_interval=1.0)
+
+
+def open_tab():
+    """Click the sidebar's GLOSS tab (Blender 3.4 has no API to choose a tab): the fourth tab
+    (Item, Tool, View, GLOSS), about 160 px below the sidebar's top at the default UI scale."""
+    window = bpy.context.window_manager.windows[0]
+    area = next(a for a in window.screen.areas if a.type == "VIEW_3D")
+    ui = next(r for r in area.regions if r.type == "UI")
+    x, y = ui.x + ui.width - 10, ui.y + ui.height - 160
+    window.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x, y=y)
+    window.event_simulate(type="LEFTMOUSE", value="PRESS", x=x, y=y)
+    window.event_simulate(type="LEFTMOUSE", value="RELEASE", x=x, y=y)
+    window.event_simulate(type="MOUSEMOVE", value="NOTHING", x=x - 600, y=y)
     bpy.app.timers.register(shoot, first_interval=2.0)
 
 
@@ -119,8 +128,9 @@ def main() -> None:
             env = {**os.environ, "HOME": str(tmp), "BLENDER_USER_SCRIPTS": str(tmp / "scripts"),
                    "BLENDER_USER_CONFIG": str(tmp / "config")}
             subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1400x860x24", "blender",
-                            "--factory-startup", "--python", str(tmp / "inside.py"), "--",
-                            str(tmp / "spec.json")], check=True, env=env, timeout=900)
+                            "--factory-startup", "--enable-event-simulate", "--python",
+                            str(tmp / "inside.py"), "--", str(tmp / "spec.json")],
+                           check=True, env=env, timeout=900)
     finally:
         server.terminate()
         server.wait(timeout=20)

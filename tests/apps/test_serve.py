@@ -489,23 +489,37 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
                 f"document.getElementById('params').value = '{json.dumps(FAST)}';"
             )
             canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
-            (
-                ActionChains(browser)
-                .key_down(Keys.SHIFT)
-                .move_to_element(canvas)
-                .click_and_hold()
-                .move_by_offset(25, 10)
-                .release()
-                .key_up(Keys.SHIFT)
-                .perform()
-            )
-            count = int(browser.find_element(By.ID, "count").text)
+
+            def paint(x, y):  # shift + drag from (x, y) off the canvas centre
+                (
+                    ActionChains(browser)
+                    .key_down(Keys.SHIFT)
+                    .move_to_element_with_offset(canvas, x, y)
+                    .click_and_hold()
+                    .move_by_offset(25, 10)
+                    .release()
+                    .key_up(Keys.SHIFT)
+                    .perform()
+                )
+                return int(browser.find_element(By.ID, "count").text)
+
+            # a reference brush from faces the view sees (it looks from -x), then a fill with it
+            assert paint(-60, 0) > 0, "shift + drag selected no face"
+            browser.find_element(By.ID, "refname").clear()
+            browser.find_element(By.ID, "refname").send_keys("picked")
+            browser.find_element(By.ID, "reference").click()
+            wait.until(lambda d: "brush done" in d.find_element(By.ID, "status").text)
+            assert browser.find_element(By.ID, "brush").get_attribute("value") == "picked"
+            assert browser.find_element(By.ID, "count").text == "0"
+            count = paint(0, 0)
             assert count > 0, "shift + drag selected no face"
             browser.find_element(By.ID, "fill").click()
             wait.until(lambda d: "fill done" in d.find_element(By.ID, "status").text)
             filled = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
             assert filled["cursor"] == before["cursor"] + 1
             assert filled["history"][-1]["faces"] == count
+            assert filled["history"][-1]["brush"] == "picked"
+            assert "picked" in filled["brushes"]
             assert browser.find_element(By.ID, "count").text == "0"  # the selection clears
             browser.find_element(By.ID, "undo").click()
             wait.until(lambda d: "undo done" in d.find_element(By.ID, "status").text)

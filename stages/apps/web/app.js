@@ -186,6 +186,7 @@ function connect() {
       await loadTexture();
       if (event.kind === "fill") { selected.clear(); showSelection(); }
     }
+    if (event.type === "done" && event.kind === "brush") { selected.clear(); showSelection(); }
     if (event.type === "done" && event.kind === "export") {
       const name = `${meshName}.glb`;
       const url = withToken(`/api/sessions/${sid}/exports/${event.result.export}/${name}`);
@@ -194,6 +195,7 @@ function connect() {
     // the state: in the first message, and in the result of each finished operation
     const state = event.type === "state" ? event : event.result;
     if (state && typeof state.session === "object") showState(state.session);
+    if (event.type === "done" && event.kind === "brush") $("brush").value = event.result.brush;
   };
 }
 
@@ -226,6 +228,10 @@ $("fill").onclick = () => {
     return status(`fill parameters are not JSON: ${e.message}`);
   }
   send({ type: "fill", faces: [...selected], brush: $("brush").value || null, params });
+};
+$("reference").onclick = () => {
+  if (!selected.size) return status("select the reference faces first (faces the view sees)");
+  send({ type: "brush", name: $("refname").value, faces: [...selected] });
 };
 $("undo").onclick = () => send({ type: "undo" });
 $("redo").onclick = () => send({ type: "redo" });

@@ -267,7 +267,7 @@ class _JobOperator(_Operator):
 
 class GLOSS_OT_fill(_JobOperator):
     bl_idname = "gloss.fill"
-    bl_label = "Fill selected faces"
+    bl_label = "Fill selection"
     bl_description = "Fill the selected faces with the brush and put the texture on the object"
 
     def start(self, context, client, sid):
@@ -280,7 +280,7 @@ class GLOSS_OT_fill(_JobOperator):
 
 class GLOSS_OT_reference(_JobOperator):
     bl_idname = "gloss.reference"
-    bl_label = "Reference from selected faces"
+    bl_label = "Make reference"
     bl_description = ("Make a brush from the texture the view sees on the selected faces; "
                       "the next fills use it")
 
@@ -296,7 +296,7 @@ class GLOSS_OT_reference(_JobOperator):
 
 class GLOSS_OT_undo(_JobOperator):
     bl_idname = "gloss.undo"
-    bl_label = "Undo fill"
+    bl_label = "Undo"
 
     def start(self, context, client, sid):
         return client.step(sid, "undo")
@@ -304,7 +304,7 @@ class GLOSS_OT_undo(_JobOperator):
 
 class GLOSS_OT_redo(_JobOperator):
     bl_idname = "gloss.redo"
-    bl_label = "Redo fill"
+    bl_label = "Redo"
 
     def start(self, context, client, sid):
         return client.step(sid, "redo")
@@ -342,17 +342,19 @@ class GLOSS_PT_panel(bpy.types.Panel):
         if obj is not None and obj.get("gloss_session"):
             box = layout.box()
             box.label(text=f"session {obj['gloss_session'][:8]}")
-            row = box.row(align=True)
-            row.prop(s, "brush_name")
-            row.prop(s, "view")
-            box.operator("gloss.reference")
-            box.prop(s, "brush")
-            box.prop(s, "params")
-            box.operator("gloss.fill", icon="BRUSH_DATA")
+            col = box.column(align=True)
+            col.label(text="Reference from a view:")
+            col.prop(s, "brush_name")
+            col.prop(s, "view")
+            col.operator("gloss.reference", icon="EYEDROPPER")
+            col = box.column(align=True)
+            col.prop(s, "brush", text="Brush")
+            col.prop(s, "params", text="Params")
+            col.operator("gloss.fill", icon="BRUSH_DATA")
             row = box.row(align=True)
             row.operator("gloss.undo", icon="LOOP_BACK")
             row.operator("gloss.redo", icon="LOOP_FORWARDS")
-            row.operator("gloss.cancel", icon="CANCEL")
+            box.operator("gloss.cancel", icon="CANCEL")
         layout.prop(s, "progress", slider=True)
         layout.label(text=s.status)
 
