@@ -5,11 +5,8 @@ are sampled as in the paper — a face by that view's face weights, a point in i
 random corner, a distance along the normal and a field of view from ranges — and rendered into
 patches of albedo, known-alpha, camera-frame normals and positions relative to the centre pixel,
 and the surface features of each pixel's point (`conditioning_features`, which a model with
-`surface_features` is conditioned on).
-Cameras whose patch is mostly unknown are rejected and drawn again. Each patch also carries the
-surface prior its holes show in training: the view's partial texture filled by surface-feature
-nearest neighbours, every known texel predicted from known texels of other spatial blocks
-(`stages.baselines.surface_knn.held_out_prior`), rendered by the same camera. Written as one
+`surface_features` is conditioned on), with the surface prior their holes show in training
+(`stages.dataset.view_patches`, which `complete`'s adaptation shares). Written as one
 WebDataset shard per view (format: stages/dataset/shards.py and the README), with a contact
 sheet.
 """
@@ -57,13 +54,11 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     import numpy as np
 
     from stages.baselines.surface import surface_data
-    from stages.baselines.surface_knn import held_out_prior, texel_features
+    from stages.baselines.surface_knn import texel_features
     from stages.dataset.shards import write_index, write_view_shard
+    from stages.dataset.view_patches import PatchSampling, sample_view_patches
     from stages.figures import contact_sheet, save_png
-    from stages.geometry.patches import render_patches
     from stages.geometry.raycast import RayCaster
-    from stages.geometry.sampling import sample_local_cameras
-    from stages.geometry.texture import render_material, texels_read
     from stages.geometry.uvraster import pad_gutters
     from stages.io.artifacts import index_views, read_split
     from stages.io.images import read_image
@@ -75,9 +70,11 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
     mesh = prepared.mesh
     caster = RayCaster(mesh)
     surface = surface_data(mesh, prepared.texture_size)
-    mapped = surface.mapped
     features = texel_features(surface, surface_features(mesh, ctx.rng))
     conditioning = conditioning_features(mesh)
+    sampling = PatchSampling(count=p.patches_per_view, patch_size=p.patch_size,
+                             distance=p.distance, fov=p.fov, min_known=p.min_known,
+                             prior_block=p.prior_block)
     partial, delit = ctx.inputs["partial_textures"], ctx.inputs["delit_views"]
     available = set(index_views(partial))
     split = read_split(ctx.inputs["split"])
@@ -90,52 +87,25 @@ def build_patches(ctx: Context[BuildPatchesParams]) -> None:
             # 1. The view's partial texture (padded across UV seams), alpha and face weights.
             texture, alpha = pad_gutters(read_image(partial / view / "texture.png")[..., :3],
                                          read_image(partial / view / "alpha.png", srgb=False)[
-                                             ..., 0], mapped)
+                                             ..., 0], surface.mapped)
             weights = np.load(partial / view / "face_weights.npy")
-            # 2. Local cameras inside the known region, rendered; mostly-unknown ones redrawn.
-            kept, metas, gbuffers = [], [], []
-            for _attempt in range(8):
-                need = p.patches_per_view - len(metas)
-                if need <= 0 or weights.sum() <= 0:
-                    break
-                cams = sample_local_cameras(mesh, weights, 2 * need, ctx.rng, p.distance, p.fov,
-                                            p.patch_size)
-                patches = render_patches(mesh, caster, cams.cameras, texture, alpha,
-                                         features=conditioning)
-                covered = patches.coverage.sum(axis=(1, 2))
-                good = patches.known.sum(axis=(1, 2)) >= p.min_known * np.maximum(covered, 1)
-                for i in np.flatnonzero(good & (covered > 0))[:need]:
-                    kept.append({f: getattr(patches, f)[i] for f in
-                                 ("albedo", "known", "coverage", "normals", "positions",
-                                  "features")})
-                    gbuffers.append(patches.gbuffers[i])
-                    metas.append({"camera": cams.cameras[i].to_dict(),
-                                  "face": int(cams.faces[i]),
-                                  "point": cams.points[i].tolist(),
-                                  "distance": float(cams.distances[i]),
-                                  "fov": float(cams.fov_y[i])})
+            # 2. Local cameras inside the known region, rendered with their surface prior.
+            sample = sample_view_patches(mesh, caster, texture, alpha, weights, surface,
+                                         features, conditioning, ctx.rng, sampling)
             progress.advance()
-            if not metas:
+            if sample is None:
                 ctx.log.warning("%s: no patch reached min_known=%.2f; view skipped", view,
                                 p.min_known)
                 continue
-            stacked = {f: np.stack([k[f] for k in kept]) for f in kept[0]}
-            stacked["albedo"] *= stacked["known"][..., None]
-            # 3. The surface prior of the view's partial texture where the patches read it,
-            #    rendered through their G-buffers.
-            prior = held_out_prior(texture, alpha > 0, surface, features, rng=ctx.rng,
-                                   block=p.prior_block,
-                                   where=texels_read(gbuffers, len(texture)))
-            stacked["prior"] = (np.stack([render_material(g, prior).albedo for g in gbuffers])
-                                * stacked["coverage"][..., None])
-            # 4. The reference view, downsampled, and the shard.
+            stacked = sample.arrays
+            # 3. The reference view, downsampled, and the shard.
             view_albedo = read_image(delit / view / "albedo.png")[..., :3]
             reference = cv2.resize(view_albedo, (p.reference_size,) * 2,
                                    interpolation=cv2.INTER_AREA)
             shard = f"{name}/{view}.tar"
             (ctx.outputs["patch_shards"] / name).mkdir(exist_ok=True)
-            count = write_view_shard(ctx.outputs["patch_shards"] / shard, view, stacked, metas,
-                                     reference)
+            count = write_view_shard(ctx.outputs["patch_shards"] / shard, view, stacked,
+                                     sample.metas, reference)
             splits[name].append({"view": view, "shard": shard, "count": count})
             for i in range(min(4, count)):
                 tiles += [stacked["albedo"][i], stacked["known"][i] > 0, stacked["prior"][i],

@@ -12,7 +12,10 @@ model was trained with) or, with `prior: geometry`, that geometry prior. `passes
 completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
 posterior mean (on the benchmark 4 passes gave +0.0-0.5 dB and +0.01-0.04 SSIM over one, for
 less detail). The model may come from another mesh (transfer: wire `model` to
-`{from: train.model, mesh: other}`).
+`{from: train.model, mesh: other}`). With `adapt_steps`, a copy of the model is first
+fine-tuned on the test view's own patches (test-time adaptation, `stages.apps.adapt`; on the
+benchmark 500 steps at 3e-4 gave +0.005 SSIM, -0.003 dB and +0.01 SWD for 2-3 minutes per mesh,
+so it is off by default).
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -75,6 +78,12 @@ class CompleteParams(Params):
     vgg_weights: ExternalPath | None = Field(
         None, description="VGG16 safetensors for NNFM on VGG features (default: normal stats)"
     )
+    adapt_steps: int = Field(0, ge=0, description="fine-tune a copy of the model this many "
+                             "steps on the test view's own patches first (test-time "
+                             "adaptation; 0: off)")
+    adapt_patches: int = Field(256, ge=1, description="patches of the test view the "
+                               "adaptation trains on")
+    adapt_lr: float = Field(1e-4, gt=0.0, description="AdamW learning rate of the adaptation")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
 
 
@@ -145,6 +154,10 @@ def complete(ctx: Context[CompleteParams]) -> None:
     model = ctx.warm(f"denoiser:{folder}:{p.device}", lambda: load_denoiser(folder, p.device))
     objective = load_objective(folder)
     patch = p.patch_size or model.config.patch_size
+    camera = read_camera(ctx.inputs["cameras"], view_id)
+    reference = view_reference(mesh, caster, camera, texture, alpha)
+    if p.adapt_steps:
+        model = _adapt(ctx, model, objective, mesh, caster, partial, reference, patch)
     settings = CompletionSettings(
         cameras=CameraSettings(
             resolution=patch, distance=p.camera_distance, density=p.camera_density
@@ -160,8 +173,6 @@ def complete(ctx: Context[CompleteParams]) -> None:
 
     # 3-4. Per pass: a brush over the view's known region (the view itself as global
     # reference), a camera plan, the batches; the passes averaged per texel.
-    camera = read_camera(ctx.inputs["cameras"], view_id)
-    reference = view_reference(mesh, caster, camera, texture, alpha)
     describe = make_descriptor(p.vgg_weights, p.device)
     texels = texel_map(mesh, size)
     prior = None
@@ -197,6 +208,49 @@ def complete(ctx: Context[CompleteParams]) -> None:
         mesh, caster, texture, result.texture, result.source, np.random.default_rng(ctx.seed)
     )
     save_png(ctx.outputs["preview"], preview)
+
+
+def _adapt(ctx, model, objective, mesh, caster, partial, reference, patch):
+    """The model fine-tuned on the test view's patches (`stages.apps.adapt`), sampled as
+    build_patches samples a training view, from an rng of their own (so the completion's draws
+    are those of an unadapted run)."""
+    import shutil
+
+    import numpy as np
+
+    from stages.apps.adapt import adapt_denoiser
+    from stages.baselines.surface import surface_data
+    from stages.baselines.surface_knn import texel_features
+    from stages.dataset.shards import PatchShards, write_index, write_view_shard
+    from stages.dataset.view_patches import PatchSampling, sample_view_patches
+    from stages.geometry.uvraster import pad_gutters
+    from stages.views.features import conditioning_features, surface_features
+
+    p = ctx.params
+    rng = np.random.default_rng([ctx.seed, 1])
+    surface = surface_data(mesh, partial.texture.shape[0])
+    texture, alpha = pad_gutters(partial.texture, partial.alpha, surface.mapped)
+    sample = sample_view_patches(
+        mesh, caster, texture, alpha, partial.face_weights, surface,
+        texel_features(surface, surface_features(mesh, rng)), conditioning_features(mesh), rng,
+        PatchSampling(count=p.adapt_patches, patch_size=patch))
+    if sample is None:
+        raise ValueError("adapt_steps: no patch of the test view is 30% known; the view sees "
+                         "too little of the mesh to adapt on: set adapt_steps: 0")
+    folder = ctx.scratch / "adapt_patches"
+    shutil.rmtree(folder, ignore_errors=True)
+    (folder / "train").mkdir(parents=True)
+    count = write_view_shard(folder / "train" / "test.tar", "test", sample.arrays, sample.metas,
+                             reference)
+    write_index(folder, {"train": [{"view": "test", "shard": "train/test.tar",
+                                    "count": count}]}, patch, reference.shape[0])
+    progress = ctx.progress(p.adapt_steps, "adaptation steps")
+    adapted = adapt_denoiser(model, objective, PatchShards(folder), steps=p.adapt_steps,
+                             lr=p.adapt_lr, batch_size=p.batch_targets, seed=ctx.seed,
+                             device=p.device,
+                             on_step=lambda loss: progress.advance(loss=loss))
+    ctx.log.info("adapted %d steps on %d patches of the test view", p.adapt_steps, count)
+    return adapted
 
 
 def _geometry_nn(ctx, mesh, caster, texture, alpha, view_id) -> None:
