@@ -81,3 +81,33 @@ def gloss_serve(folder, store, host="127.0.0.1"):
     finally:
         server.terminate()
         server.wait(timeout=10)
+
+
+# The fish of dags/assets (14208 faces) with the stand-in stages: the browser test's mesh.
+FISH_DAG = """
+name: fish-page
+seed: 3
+stages_package: tests.apps.stages
+meshes:
+  - id: fish
+    generate: {size: 64, mesh: fish}
+stages:
+  prepare_mesh: {}
+  train: {}
+  views: {}
+  make_brush: {params: {source: view, patches: 4, resolution: 16, min_known: 0.5}}
+"""
+
+
+def wait_job(base: str, sid: str, job: str, timeout: float = 120.0) -> dict:
+    """Poll a job of a live server until it ends; it must end done."""
+    import httpx
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        state = httpx.get(f"{base}/api/sessions/{sid}/jobs/{job}").json()
+        if state["state"] not in ("queued", "running"):
+            assert state["state"] == "done", state
+            return state
+        time.sleep(0.1)
+    raise AssertionError(f"job {job} still running after {timeout} s")

@@ -18,7 +18,7 @@ from stages.apps.blender_command import write_addon
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import RayCaster
 from tests.apps.scenes import one_view, true_texture
-from tests.apps.serving import DAG, FAST, ROOT, gloss_serve
+from tests.apps.serving import DAG, FAST, ROOT, gloss_serve, wait_job
 
 BLENDER = shutil.which("blender")
 
@@ -75,7 +75,7 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
         # the faces: a reference region the DAG's view sees best, and faces elsewhere to fill
         reply = httpx.post(f"{base}/api/sessions", json={"mesh": "ball"}).json()
         sid = reply["session"]["id"]
-        _wait(base, sid, reply["job"])
+        wait_job(base, sid, reply["job"])
         data = httpx.get(f"{base}/api/sessions/{sid}/mesh.json").json()
         mesh = Mesh(np.array(data["vertices"], float), np.array(data["faces"]),
                     np.array(data["uv"], float))
@@ -106,18 +106,3 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
     assert state["cursor"] == 1 and "reference" in state["brushes"]
     assert state["history"][-1]["brush"] == "reference"
     assert state["history"][-1]["faces"] == len(spec["fill_faces"])
-
-
-def _wait(base, sid, job, timeout=120.0):
-    import time
-
-    import httpx
-
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        state = httpx.get(f"{base}/api/sessions/{sid}/jobs/{job}").json()
-        if state["state"] not in ("queued", "running"):
-            assert state["state"] == "done", state
-            return state
-        time.sleep(0.1)
-    raise AssertionError(f"job {job} still running after {timeout} s")

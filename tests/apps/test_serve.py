@@ -25,7 +25,7 @@ from stages.apps.serve import create_app, three_folder  # noqa: E402
 from stages.geometry.raycast import RayCaster  # noqa: E402
 from stages.io.mesh_artifact import load_prepared  # noqa: E402
 from tests.apps.scenes import one_view, true_texture  # noqa: E402
-from tests.apps.serving import DAG, FACES_A, FACES_B, FAST, gloss_serve  # noqa: E402
+from tests.apps.serving import DAG, FACES_A, FACES_B, FAST, FISH_DAG, gloss_serve, wait_job  # noqa: E402
 
 JSON = {"content-type": "application/json"}
 
@@ -542,6 +542,77 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             assert not errors, errors
     finally:
         browser.quit()
+
+
+def test_the_page_fills_a_tenth_of_the_fish_from_a_reference_it_picked(tmp_path, monkeypatch):
+    """Issue 12's check on the fish (the stand-in model and view of the tiny DAG): in chromium,
+    paint about 10% of the faces, make a reference from faces the view sees, fill; the texels of
+    the filled faces change and no other; undo restores the texture byte for byte."""
+    import httpx
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    monkeypatch.setenv("GLOSS_SLOT_DIR", str(tmp_path / "slots"))
+    (tmp_path / "dag.yaml").write_text(FISH_DAG)
+    browser = _chromium()
+    try:
+        with gloss_serve(tmp_path, tmp_path / "store") as (base, printed):
+            created = httpx.post(f"{base}/api/sessions", json={"mesh": "fish"}).json()
+            sid = created["session"]["id"]
+            wait_job(base, sid, created["job"])
+            # a first fill (over HTTP), so that there is a texture to compare with and undo to
+            first = httpx.post(f"{base}/api/sessions/{sid}/fill",
+                               json={"faces": list(range(200)), "params": FAST}).json()
+            wait_job(base, sid, first["job"])
+            before = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+            browser.get(f"{base}/#session={sid}")
+            wait = WebDriverWait(browser, 120, poll_frequency=0.2)
+            status = lambda d: d.find_element(By.ID, "status").text  # noqa: E731
+            wait.until(lambda d: d.execute_script("return document.body.dataset.loaded") == sid)
+            browser.execute_script(
+                f"document.getElementById('params').value = '{json.dumps(FAST)}';")
+            canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
+
+            def paint(radius, x, y, dx, dy):  # shift + drag from (x, y) off the canvas centre
+                browser.execute_script(f"document.getElementById('radius').value = '{radius}';")
+                (ActionChains(browser).key_down(Keys.SHIFT)
+                 .move_to_element_with_offset(canvas, x, y).click_and_hold()
+                 .move_by_offset(dx, dy).release().key_up(Keys.SHIFT).perform())
+                return int(browser.find_element(By.ID, "count").text)
+
+            assert paint(0.03, -40, 0, 10, 5) > 0, "shift + drag selected no face"
+            browser.find_element(By.ID, "reference").click()
+            wait.until(lambda d: "brush done" in status(d) or "failed" in status(d))
+            assert "brush done" in status(browser), status(browser) + "".join(printed)
+            assert browser.find_element(By.ID, "count").text == "0"
+            count = paint(0.17, -30, -30, 60, 60)
+            faces = 14208
+            assert 0.07 * faces < count < 0.14 * faces, f"{count} of {faces} faces painted"
+            browser.find_element(By.ID, "fill").click()
+            wait.until(lambda d: "fill done" in status(d) or "failed" in status(d))
+            assert "fill done" in status(browser), status(browser) + "".join(printed)
+            state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert state["history"][-1]["faces"] == count
+            assert state["history"][-1]["brush"] == "reference"
+            after = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+            browser.find_element(By.ID, "undo").click()
+            wait.until(lambda d: "undo done" in status(d))
+            undone = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+    finally:
+        browser.quit()
+    # the texels of the painted faces changed and no other did; undo gives the texture back
+    assert undone == before
+    session = json.loads((tmp_path / "store" / "sessions" / sid / "session.json").read_text())
+    painted = np.loadtxt(tmp_path / "store" / session["steps"][-1]["params"]["faces"],
+                         dtype=np.int64, ndmin=1)
+    assert len(painted) == count
+    mesh = load_prepared(next((tmp_path / "store").glob("**/prepare_mesh/mesh"))).mesh
+    changed = np.any(_pixels(before) != _pixels(after), axis=-1)
+    selection = selection_from_faces(texel_map(mesh, changed.shape[0]), painted)
+    assert changed[selection].mean() > 0.5
+    assert not changed[~selection].any(), f"{changed[~selection].sum()} texels outside"
 
 
 def test_deleting_a_session_unpins_its_runs(served, session):
