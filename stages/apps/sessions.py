@@ -204,11 +204,10 @@ def serve_jobs(conn: Any) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the server, which stops this
-    warm = False
+    # what a fill needs is imported beside the first job (a session's opening: restores, mostly
+    # I/O), on the other core; a job that needs a module first waits on its import lock
+    threading.Thread(target=_warm_up, name="gloss-warm-up", daemon=True).start()
     while True:
-        if not warm and not conn.poll(0.05):  # idle: import what a fill needs before one comes
-            _warm_up()
-            warm = True
         try:
             job = conn.recv()
         except (EOFError, OSError):
