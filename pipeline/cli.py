@@ -435,8 +435,10 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("interrupted", 130)
     finally:
         # The process exits next: frozen objects are left out of the collector's last walk over
-        # everything (a 9000-run plan and its record: about 0.015 s).
-        gc.freeze()
+        # everything (a 9000-run plan and its record: about 0.015 s). A command that ran stages
+        # in this process sets freeze_at_exit=False, so that their extension objects are freed.
+        if getattr(args, "freeze_at_exit", True):
+            gc.freeze()
 
 
 if __name__ == "__main__":

@@ -54,7 +54,9 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
         metavar="NAME=VALUE",
         help="another fill parameter, e.g. --set blend_margin=8 (value as YAML)",
     )
-    p.set_defaults(fn=cmd_fill)
+    # the fill runs in this process: let exit free its objects (OpenImageIO's bindings report
+    # the ones a frozen collector leaves alive as leaks)
+    p.set_defaults(fn=cmd_fill, freeze_at_exit=False)
 
 
 def add_instance_arguments(p: argparse.ArgumentParser, texture: str) -> None:

@@ -113,3 +113,21 @@ def test_a_failing_fill_names_its_log(dag, capsys):
     assert _gloss_fill(*argv) == 1
     err = capsys.readouterr().err
     assert "gloss_fill@ball failed: ValueError: faces out of range" in err and "log:" in err
+
+
+def test_gloss_fill_in_process_exits_without_binding_leak_reports(dag):
+    """The fill runs inside the `gloss` process; at exit its extension objects are freed, not
+    reported by OpenImageIO's bindings as leaks (the engine froze the collector at exit)."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    run = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "fill", str(dag / "dag.yaml"), "--mesh", "ball",
+         "--faces", str(dag / "faces.txt"), "--store", str(dag / "store"), *FAST],
+        capture_output=True, text=True, cwd=root, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(root), "GLOSS_SLOT_DIR": str(dag / "slots")})
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("fill of ball: run ")
+    assert "leaked" not in run.stderr, run.stderr[-2000:]
