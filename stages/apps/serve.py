@@ -13,7 +13,9 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     GET    /api/health                          {"ok": true}
     GET    /api/meshes                          the DAG's mesh ids
     GET    /api/sessions                        the sessions of this store and DAG
-    POST   /api/sessions                        {"mesh": ID} -> 201, the session; opens it
+    POST   /api/uploads?name=FILE.obj           a mesh file as the body -> 201, {"upload": ...}
+    POST   /api/sessions                        {"mesh": ID} or {"upload": DIGEST} -> 201, the
+                                                session; opens it
     GET    /api/sessions/{id}                   history, cursor, brushes, exports, queue
     DELETE /api/sessions/{id}                   cancel its jobs, unpin its runs
     POST   /api/sessions/{id}/fill              {"faces": [int], "brush": NAME?, "params": {}}
@@ -57,10 +59,13 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from stages.apps.sessions import MAX_WORKERS, Base, Job, SessionManager
+from stages.apps.uploads import UploadError, read_upload, store_upload
 
 WEB = Path(__file__).with_name("web")  # the page: index.html, app.js
 THREE_DIR = Path(__file__).resolve().parents[2] / ".node" / "node_modules" / "three"
 MAX_BODY = 4 * 2**20  # bytes of one request body or WebSocket message
+MAX_UPLOAD = 64 * 2**20  # bytes of one uploaded mesh (POST /api/uploads)
+UPLOADS = "/api/uploads"
 MAX_FACES = 2_000_000  # face indices of one selection
 NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$"
 FILE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
@@ -77,7 +82,8 @@ Faces = Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_len
 
 
 class CreateSession(_Request):
-    mesh: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,199}$")
+    mesh: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,199}$")
+    upload: str | None = Field(None, pattern=r"^[0-9a-f]{32}$", description="POST /api/uploads")
 
 
 class Fill(_Request):
@@ -187,8 +193,12 @@ class Guard:
     name: no DNS rebinding), the Origin (when a browser sends one, it must be the server's own:
     no other web page may drive the server), the token (when one is set) and the body size."""
 
-    def __init__(self, app: Any, token: str | None, max_body: int):
-        self.app, self.token, self.max_body = app, token, max_body
+    def __init__(self, app: Any, token: str | None, max_body: int, max_upload: int):
+        self.app, self.token = app, token
+        self.max_body, self.max_upload = max_body, max_upload
+
+    def _limit(self, scope: dict) -> int:
+        return self.max_upload if scope.get("path") == UPLOADS else self.max_body
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] not in ("http", "websocket"):
@@ -202,9 +212,9 @@ class Guard:
                 return None
             return await _send_json(send, status, {"error": message, "field": field})
         if scope["type"] == "http" and b"content-length" not in headers:
-            receive = await self._buffered(receive)
+            receive = await self._buffered(receive, self._limit(scope))
             if receive is None:
-                error = {"error": f"request body over {self.max_body} bytes", "field": None}
+                error = {"error": f"request body over {self._limit(scope)} bytes", "field": None}
                 return await _send_json(send, 413, error)
         return await self.app(scope, receive, send)
 
@@ -227,9 +237,9 @@ class Guard:
                 ),
                 "token",
             )
-        length = headers.get(b"content-length")
-        if length is not None and (not length.isdigit() or int(length) > self.max_body):
-            return 413, f"request body over {self.max_body} bytes", None
+        length, limit = headers.get(b"content-length"), self._limit(scope)
+        if length is not None and (not length.isdigit() or int(length) > limit):
+            return 413, f"request body over {limit} bytes", None
         return None
 
     def _authorised(self, scope: dict) -> bool:
@@ -243,8 +253,8 @@ class Guard:
             given = (query.get("token") or [""])[0]
         return hmac.compare_digest(given.encode(), self.token.encode())
 
-    async def _buffered(self, receive: Any) -> Any:
-        """A body sent without a length (chunked), read here up to `max_body` bytes: a receive
+    async def _buffered(self, receive: Any, limit: int) -> Any:
+        """A body sent without a length (chunked), read here up to `limit` bytes: a receive
         that replays it, or None when it is too large (or the client left)."""
         body, more = b"", True
         while more:
@@ -253,7 +263,7 @@ class Guard:
                 return None
             body += message.get("body", b"")
             more = message.get("more_body", False)
-            if len(body) > self.max_body:
+            if len(body) > limit:
                 return None
         replayed = False
 
@@ -289,7 +299,9 @@ def create_app(
     *,
     token: str | None = None,
     max_body: int = MAX_BODY,
+    max_upload: int = MAX_UPLOAD,
     max_workers: int = MAX_WORKERS,
+    upload_seconds: float | None = None,
 ) -> Any:
     """The FastAPI app over `store` and the DAG file `dag`; `token` None: no token needed
     (a loopback bind)."""
@@ -424,10 +436,35 @@ def create_app(
 
     @app.post("/api/sessions", status_code=201)
     def create(body: CreateSession) -> dict:
-        if body.mesh not in dag_file.mesh_ids:
+        if (body.mesh is None) == (body.upload is None):
+            raise RequestError(422, "give either mesh (an id of the DAG's) or upload (the "
+                               "digest POST /api/uploads returned)", "mesh")
+        if body.upload is not None:
+            try:
+                upload = read_upload(manager.store.root / "uploads", body.upload)
+            except KeyError:
+                raise RequestError(404, f"no upload {body.upload!r}: POST the mesh file to "
+                                   f"{UPLOADS} first", "upload") from None
+            session, job = manager.create(upload.mesh_id, upload.path)
+        elif body.mesh not in dag_file.mesh_ids:
             raise RequestError(404, f"no mesh {body.mesh!r} in {Path(dag).name}", "mesh")
-        session, job = manager.create(body.mesh)
+        else:
+            session, job = manager.create(body.mesh)
         return {"job": job.id, **manager.state(session)}
+
+    @app.post(UPLOADS, status_code=201)
+    async def upload(request: Request, name: str) -> dict:
+        """A mesh file as the raw body (`?name=FILE.obj`), stored in the store and parsed in a
+        child process with time and memory limits before any session may use it."""
+        data = await request.body()
+        limits = {} if upload_seconds is None else {"seconds": upload_seconds}
+        try:
+            stored = await asyncio.get_running_loop().run_in_executor(
+                None, lambda: store_upload(manager.store.root / "uploads", name, data, **limits))
+        except UploadError as exc:
+            field = "name" if str(exc).startswith("name ") else "body"
+            raise RequestError(422, str(exc), field) from None
+        return stored.summary()
 
     @app.get("/api/sessions/{sid}")
     async def state(sid: str) -> dict:
@@ -591,7 +628,7 @@ def create_app(
                 "field": None,
             }
 
-    return Guard(app, token, max_body)
+    return Guard(app, token, max_body, max_upload)
 
 
 async def _receive(websocket: WebSocket) -> str | None:

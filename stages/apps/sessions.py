@@ -89,6 +89,7 @@ class Session:
     cursor: int = 0  # steps applied: the current texture is that of steps[cursor - 1]
     brushes: dict[str, Step] = field(default_factory=dict)  # session brushes by name
     exports: list[dict] = field(default_factory=list)  # {"cursor", "key", "files"}
+    upload: str | None = None  # an uploaded mesh's file, relative to the store (None: the DAG's)
 
     def to_json(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
@@ -138,6 +139,7 @@ class Session:
                 for s in self.steps
             ],
             "brushes": sorted(self.brushes),
+            "texture": self.texture_record() is not None,
             "can_undo": self.cursor > 0,
             "can_redo": self.cursor < len(self.steps),
             "exports": [
@@ -276,12 +278,18 @@ class Worker:
 
 
 def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
+    from pipeline.context import MeshEntry
     from pipeline.dag import Instance, Wire, load_dag, load_stage
     from pipeline.executors import InlineExecutor
     from pipeline.runner import Runner
 
     dag = load_dag(job["dag"])
     mesh = job["mesh"]
+    if job.get("upload"):  # an uploaded file: one more mesh of the DAG
+        if mesh in dag.mesh_ids:
+            raise LookupError(f"{Path(job['dag']).name} has a mesh {mesh!r} already")
+        dag = dataclasses.replace(dag, meshes=[*dag.meshes, MeshEntry(mesh, Path(job["upload"]))],
+                                  _params_cache={})
     instances = dict(dag.instances)
     for spec in job["instances"]:
         wiring = {
@@ -416,8 +424,18 @@ class SessionManager:
             raise KeyError(sid)
         return self.sessions[sid]
 
-    def create(self, mesh: str) -> tuple[Session, Job]:
-        session = Session(uuid.uuid4().hex, self.dag_path, mesh, self.base, time.time())
+    def create(self, mesh: str, upload: Path | None = None) -> tuple[Session, Job]:
+        """A session of a mesh of the DAG, or of an uploaded file (`stages.apps.uploads`) run
+        as one more mesh of it, id `mesh`. With a model from another mesh (`model_mesh`), an
+        upload's session trains nothing and starts untextured; otherwise opening it runs the
+        DAG's stages on it, training included."""
+        base = self.base
+        if upload is not None:
+            upload = str(Path(upload).resolve().relative_to(self.store.root.resolve()))
+            if base.model_mesh is not None:
+                base = dataclasses.replace(base, texture=None)
+        session = Session(uuid.uuid4().hex, self.dag_path, mesh, base, time.time(),
+                          upload=upload)
         with self._lock:
             self.sessions[session.id] = session
             self.save(session)
@@ -559,7 +577,8 @@ class SessionManager:
         from stages.io.mesh_artifact import load_prepared
 
         base = session.base
-        targets = [base.mesh, base.model, base.brush] + ([base.texture] if base.texture else [])
+        model = [] if session.upload and base.model_mesh else [base.model]  # no training
+        targets = [base.mesh, *model, base.brush] + ([base.texture] if base.texture else [])
         done = self._run(session, job, targets, [])
         for name, run in done.items():
             session.base_outputs[name] = {**run["outputs"], "key": run["key"]}
@@ -710,6 +729,7 @@ class SessionManager:
             "dag_name": f"{Path(self.dag_path).stem}-serve-{session.id[:8]}",
             "store": str(self.store.root),
             "mesh": session.mesh,
+            "upload": str(self.store.root / session.upload) if session.upload else None,
             "targets": targets,
             "instances": instances,
             # the session's own runs are pinned as they are made; the DAG's runs that opening

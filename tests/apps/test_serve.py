@@ -534,6 +534,17 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             browser.get(f"{base}/#session={sid}")
             wait.until(lambda d: d.execute_script(loaded) == sid)
             assert browser.find_element(By.ID, "sessions").get_attribute("value") == sid
+            # a mesh of one's own: upload, a session of it opens and its mesh is shown
+            from tests.apps.scenes import bumpy_ball
+
+            obj = folder / "mine.obj"
+            obj.write_text(_obj_text(bumpy_ball(resolution=5)))
+            browser.find_element(By.ID, "file").send_keys(str(obj))
+            browser.find_element(By.ID, "upload").click()
+            wait.until(lambda d: d.execute_script(loaded) not in (None, sid))
+            opened = browser.execute_script(loaded)
+            mine = httpx.get(f"{base}/api/sessions/{opened}").json()["session"]
+            assert mine["mesh"].startswith("upload-") and mine["opened"]
             errors = [
                 e
                 for e in browser.get_log("browser")
@@ -656,3 +667,84 @@ def test_sessions_share_a_capped_number_of_worker_processes(served, monkeypatch)
         sid = created[0]["session"]["id"]
         job = _wait(client, sid, client.post(f"/api/sessions/{sid}/undo").json()["job"])
         assert job["state"] == "failed" and job["error"] == "nothing to undo"
+
+
+def _obj_text(mesh) -> str:
+    """The mesh as OBJ text with its UVs."""
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in mesh.uv]
+    lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in face) for face in mesh.faces]
+    return "\n".join(lines) + "\n"
+
+
+def test_an_uploaded_mesh_is_checked_stored_and_filled(served):
+    from tests.apps.scenes import bumpy_ball
+
+    folder, store = served
+    mesh = bumpy_ball(resolution=6)
+    data = _obj_text(mesh).encode()
+    app = create_app(store, folder / "dag.yaml")
+    with _client(app) as client:
+        reply = client.post("/api/uploads?name=ball.obj", content=data)
+        assert reply.status_code == 201, reply.text
+        upload = reply.json()
+        assert upload["faces"] == len(mesh.faces) and upload["uv"] is True
+        assert upload["mesh"] == f"upload-{upload['upload'][:12]}"
+        stored = store / "uploads" / upload["upload"] / "ball.obj"
+        assert stored.read_bytes() == data
+        again = client.post("/api/uploads?name=ball.obj", content=data).json()
+        assert again == upload  # the same bytes: the same upload
+        created = client.post("/api/sessions", json={"upload": upload["upload"]})
+        assert created.status_code == 201, created.text
+        sid = created.json()["session"]["id"]
+        assert _wait(client, sid, created.json()["job"])["state"] == "done"
+        state = client.get(f"/api/sessions/{sid}").json()["session"]
+        assert state["mesh"] == upload["mesh"] and state["faces"] == len(mesh.faces)
+        working = client.get(f"/api/sessions/{sid}/mesh.json").json()
+        assert len(working["faces"]) == len(mesh.faces)
+        fill = client.post(f"/api/sessions/{sid}/fill",
+                           json={"faces": list(range(30)), "params": FAST})
+        assert _wait(client, sid, fill.json()["job"])["state"] == "done"
+        alpha = _pixels(client.get(f"/api/sessions/{sid}/alpha.png").content)
+        assert (alpha > 0).any()
+    # a new server over the store lists the upload's session with its history
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        listed = {s["id"]: s for s in client.get("/api/sessions").json()["sessions"]}
+        assert listed[sid]["mesh"] == upload["mesh"] and listed[sid]["cursor"] == 1
+
+
+def test_hostile_uploads_are_refused_and_leave_nothing(served):
+    import os
+
+    folder, store = served
+    before = sorted((store / "uploads").iterdir()) if (store / "uploads").is_dir() else []
+    from tests.apps.scenes import bumpy_ball
+
+    obj = _obj_text(bumpy_ball(resolution=4)).encode()
+    app = create_app(store, folder / "dag.yaml", max_upload=64 * 1024, upload_seconds=0.1)
+    cases = [
+        ("?name=../evil.obj", obj, 422, "name"),
+        ("?name=sub/evil.obj", obj, 422, "name"),
+        ("?name=evil.exe", obj, 422, "name"),
+        ("?name=.obj", obj, 422, "name"),
+        ("", obj, 422, "name"),
+        ("?name=empty.obj", b"", 422, "body"),
+        ("?name=huge.obj", b"v 0 0 0\n" * 20000, 413, None),
+        ("?name=slow.obj", obj, 422, "body"),  # not parsed within 0.1 s
+    ]
+    with _client(app) as client:
+        for query, body, status, field in cases:
+            reply = client.post(f"/api/uploads{query}", content=body)
+            assert reply.status_code == status, (query, reply.text)
+            assert reply.json()["field"] == field, (query, reply.json())
+        assert "within 0.1 s" in client.post("/api/uploads?name=slow.obj", content=obj).text
+        both = client.post("/api/sessions", json={"mesh": "ball", "upload": "0" * 32})
+        assert both.status_code == 422 and "either mesh" in both.json()["error"]
+        unknown = client.post("/api/sessions", json={"upload": "0" * 32})
+        assert unknown.status_code == 404 and unknown.json()["field"] == "upload"
+    with _client(create_app(store, folder / "dag.yaml")) as client:
+        junk = client.post("/api/uploads?name=junk.obj", content=os.urandom(4096))
+        assert junk.status_code == 422 and "not an OBJ file" in junk.json()["error"]
+        assert str(store) not in junk.json()["error"]  # no path of the server's machine
+    after = sorted((store / "uploads").iterdir()) if (store / "uploads").is_dir() else []
+    assert after == before

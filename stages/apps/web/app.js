@@ -57,6 +57,7 @@ controls.addEventListener("change", redraw);
 window.addEventListener("resize", resize);
 resize();
 
+let hasTexture = false;  // the session has a texture (its state says so)
 let sid = null, ws = null, mesh = null, overlay = null, centroids = null, positions = null;
 let faces = null, meshName = "mesh";
 const selected = new Set();
@@ -104,7 +105,8 @@ function pixelsOf(image) {
 }
 
 async function loadTexture() {
-  const [albedo, alpha] = await Promise.all([bitmap("texture.png"), bitmap("alpha.png")]);
+  const [albedo, alpha] = hasTexture
+    ? await Promise.all([bitmap("texture.png"), bitmap("alpha.png")]) : [null, null];
   if (!albedo) {  // no texture yet: plain grey
     mesh.material = new THREE.MeshLambertMaterial({ color: 0x888888 });
     return redraw();
@@ -181,6 +183,9 @@ function connect() {
     } else if (event.type !== "pong") {
       status(`${event.kind || ""} ${event.type}${event.error ? `: ${event.error}` : ""}`);
     }
+    // the state: in the first message, and in the result of each finished operation
+    const state = event.type === "state" ? event : event.result;
+    if (state && typeof state.session === "object") showState(state.session);
     if (event.type === "done" && event.kind === "open") await loadMesh();
     if (event.type === "done" && ["fill", "undo", "redo"].includes(event.kind)) {
       await loadTexture();
@@ -192,14 +197,12 @@ function connect() {
       const url = withToken(`/api/sessions/${sid}/exports/${event.result.export}/${name}`);
       $("download").innerHTML = `<a href="${url}" download="${name}">download</a>`;
     }
-    // the state: in the first message, and in the result of each finished operation
-    const state = event.type === "state" ? event : event.result;
-    if (state && typeof state.session === "object") showState(state.session);
     if (event.type === "done" && event.kind === "brush") $("brush").value = event.result.brush;
   };
 }
 
 function showState(session) {
+  hasTexture = session.texture;
   $("undo").disabled = !session.can_undo;
   $("redo").disabled = !session.can_redo;
   const brush = $("brush"), current = brush.value;
@@ -241,6 +244,19 @@ $("clear").onclick = () => { selected.clear(); showSelection(); };
 $("sessions").onchange = (e) => e.target.value && open(e.target.value);
 $("new").onclick = async () => {
   const created = await api("POST", "/api/sessions", { mesh: $("meshes").value });
+  await listSessions(created.session.id);
+  await open(created.session.id);
+};
+
+$("upload").onclick = async () => {
+  const file = $("file").files[0];
+  if (!file) return status("choose a mesh file first (.obj, .ply, .stl, .off, .glb)");
+  status(`uploading ${file.name} (${Math.round(file.size / 1024)} KB) and checking it...`);
+  const reply = await fetch(withToken(`/api/uploads?name=${encodeURIComponent(file.name)}`),
+                            { method: "POST", body: file });
+  const upload = await reply.json();
+  if (!reply.ok) return status(`error: ${upload.error}`);
+  const created = await api("POST", "/api/sessions", { upload: upload.upload });
   await listSessions(created.session.id);
   await open(created.session.id);
 };

@@ -1,5 +1,6 @@
 """Writes the prepared bumpy ball, textured, at the size the mesh's `generate` spec names; with
-`mesh: fish` in the spec, the repo's fish (dags/assets/fish) with the same stand-in texture."""
+`mesh: fish` in the spec, the repo's fish (dags/assets/fish); a mesh given by its file (an
+upload of gloss serve) is that file, at 48 texels."""
 
 from pathlib import Path
 
@@ -15,8 +16,10 @@ FISH = Path(__file__).resolve().parents[3] / "dags" / "assets" / "fish" / "fish.
 
 @stage(inputs={"source": MeshSource()}, outputs={"mesh": "mesh/"})
 def prepare_mesh(ctx: Context) -> None:
-    size = int(ctx.mesh.generate["size"])
-    if ctx.mesh.generate.get("mesh") == "fish":
-        save_prepared(ctx.outputs["mesh"], prepare(load_mesh_file(FISH), texture_size=size))
+    spec = ctx.mesh.generate or {}
+    size = int(spec.get("size", 48))
+    if ctx.mesh.path is not None or spec.get("mesh") == "fish":
+        source = load_mesh_file(ctx.mesh.path or FISH)
+        save_prepared(ctx.outputs["mesh"], prepare(source, texture_size=size))
     else:
         write_prepared(ctx.outputs["mesh"], bumpy_ball(), true_texture(size), size)

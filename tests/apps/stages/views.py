@@ -15,7 +15,7 @@ from tests.apps.upstream import write_view_artifacts
     outputs={"partial_textures": "partial_textures/", "cameras": "cameras.json"},
 )
 def views(ctx: Context) -> None:
-    size = int(ctx.mesh.generate["size"])
+    size = int((ctx.mesh.generate or {}).get("size", 48))
     with tempfile.TemporaryDirectory() as tmp:
         paths = write_view_artifacts(Path(tmp), load_prepared(ctx.inputs["mesh"]).mesh, size)
         shutil.copytree(
