@@ -4,7 +4,8 @@
 
 Installs and enables the add-on zip, then, through its operators only: connects, opens a session
 of the mesh, makes a reference brush from the reference faces, fills the fill faces with it,
-undoes and redoes. After each step it records the bytes of the image on the object's material
+undoes and redoes; then sends a UV sphere of its own (an upload) and fills 20 of its faces.
+After each step it records the bytes of the image on the object's material
 (the packed PNG), and writes them with the session id to the spec's "out" folder."""
 
 import hashlib
@@ -58,4 +59,16 @@ check(bpy.ops.gloss.undo(wait=True))
 record["undone"] = material_image(obj)
 check(bpy.ops.gloss.redo(wait=True))
 record["redone"] = material_image(obj)
+# an object of one's own: sent (uploaded), its session opened, a fill on it
+bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8)
+mine = bpy.context.active_object
+record["sent_faces"] = sum(len(p.vertices) - 2 for p in mine.data.polygons)  # triangles
+check(bpy.ops.gloss.send_object())
+copy = bpy.context.active_object
+record["sent"] = {"session": copy["gloss_session"], "faces": len(copy.data.polygons),
+                  "source_hidden": mine.hide_get(), "status": settings.status}
+select(copy, range(20))
+settings.brush = ""
+check(bpy.ops.gloss.fill(wait=True))
+record["sent"]["filled"] = material_image(copy)
 (out / "record.json").write_text(json.dumps(record))

@@ -96,6 +96,9 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
         record = json.loads((tmp_path / "record.json").read_text())
         state = httpx.get(f"{base}/api/sessions/{record['session']}").json()["session"]
         texture = httpx.get(f"{base}/api/sessions/{record['session']}/texture.png").content
+        sent = record["sent"]
+        mine = httpx.get(f"{base}/api/sessions/{sent['session']}").json()["session"]
+        mine_texture = httpx.get(f"{base}/api/sessions/{sent['session']}/texture.png").content
     assert record["faces"] == len(mesh.faces)  # the object's faces are the server's
     assert record["opened"] is None  # this DAG has no texture before the first fill
     digest = hashlib.sha256(texture).hexdigest()
@@ -106,3 +109,7 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
     assert state["cursor"] == 1 and "reference" in state["brushes"]
     assert state["history"][-1]["brush"] == "reference"
     assert state["history"][-1]["faces"] == len(spec["fill_faces"])
+    # the object sent: uploaded, opened as a session of its own, filled
+    assert mine["mesh"].startswith("upload-") and mine["cursor"] == 1
+    assert sent["faces"] == mine["faces"] == record["sent_faces"]
+    assert sent["source_hidden"] and sent["filled"][0] == hashlib.sha256(mine_texture).hexdigest()

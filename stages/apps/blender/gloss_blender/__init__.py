@@ -1,8 +1,9 @@
 """GLOSS texturing in Blender: a panel (3D View > sidebar > GLOSS) that talks to `gloss serve`.
 
-Connect to the server, open a session of one of its DAG's meshes (the mesh comes in as an
-object whose faces are the server's face indices), select faces in Edit Mode, optionally make a
-reference brush from selected faces the test view sees, and fill the selection: progress shows
+Connect to the server, open a session of one of its DAG's meshes or send the active object
+(uploaded; the mesh comes back in as an object whose faces are the server's face indices),
+select faces in Edit Mode, optionally make a reference brush from selected faces the test view
+sees, and fill the selection: progress shows
 in the panel, and the returned texture goes on the object's material. Undo and redo step
 through the session's history, which lives in the server's store.
 
@@ -201,6 +202,54 @@ class GLOSS_OT_open(_Operator):
         return {"FINISHED"}
 
 
+class GLOSS_OT_send(_Operator):
+    bl_idname = "gloss.send_object"
+    bl_label = "Send active object"
+    bl_description = ("Upload the active mesh object (triangulated, with its UVs) and open a "
+                      "session of it: the server runs its DAG's stages on it")
+
+    def run(self, context):
+        source = context.active_object
+        if source is None or source.type != "MESH":
+            raise ServerError("select a mesh object to send")
+        if source.get("gloss_session"):
+            raise ServerError("this object came from a session already: fill it directly")
+        path = os.path.join(tempfile.mkdtemp(prefix="gloss_"), f"{_file_name(source.name)}.obj")
+        try:
+            bpy.ops.object.select_all(action="DESELECT")
+            source.select_set(True)
+            bpy.ops.wm.obj_export(filepath=path, export_selected_objects=True, export_uv=True,
+                                  export_normals=False, export_materials=False,
+                                  export_triangulated_mesh=True, forward_axis="NEGATIVE_Z",
+                                  up_axis="Y")
+            with open(path, "rb") as f:
+                data = f.read()
+        finally:
+            if os.path.exists(path):
+                os.remove(path)
+            os.rmdir(os.path.dirname(path))
+        s = _settings(context)
+        client = _client(context)
+        upload = client.upload(os.path.basename(path), data)
+        s.status = f"sent {upload['faces']} faces; opening a session (the DAG's stages run)"
+        sid = client.open_session(upload=upload["upload"])
+        obj = build_object(context, f"gloss_{source.name}", client.mesh(sid))
+        obj["gloss_session"] = sid
+        obj.location = source.matrix_world.translation  # the server's copy is unit-sized
+        _refresh_texture(context, obj)
+        source.hide_set(True)
+        context.view_layer.objects.active = obj
+        obj.select_set(True)
+        s.status = f"session {sid[:8]} of {source.name}"
+        return {"FINISHED"}
+
+
+def _file_name(name: str) -> str:
+    """A file name the server accepts (letters, digits, '_', '-', '.')."""
+    kept = "".join(c if c.isalnum() or c in "_-" else "_" for c in name).strip("_-")
+    return kept[:60] or "object"
+
+
 class _JobOperator(_Operator):
     """Start a job, then follow it: modal with a timer in the UI, blocking with `wait` (and in
     background mode); on success the object's texture is refreshed."""
@@ -338,6 +387,7 @@ class GLOSS_PT_panel(bpy.types.Panel):
         col = layout.column(align=True)
         col.prop(s, "mesh")
         col.operator("gloss.open_session")
+        col.operator("gloss.send_object", icon="EXPORT")
         obj = context.active_object
         if obj is not None and obj.get("gloss_session"):
             box = layout.box()
@@ -359,8 +409,8 @@ class GLOSS_PT_panel(bpy.types.Panel):
         layout.label(text=s.status)
 
 
-CLASSES = (GlossSettings, GLOSS_OT_connect, GLOSS_OT_open, GLOSS_OT_fill, GLOSS_OT_reference,
-           GLOSS_OT_undo, GLOSS_OT_redo, GLOSS_OT_cancel, GLOSS_PT_panel)
+CLASSES = (GlossSettings, GLOSS_OT_connect, GLOSS_OT_open, GLOSS_OT_send, GLOSS_OT_fill,
+           GLOSS_OT_reference, GLOSS_OT_undo, GLOSS_OT_redo, GLOSS_OT_cancel, GLOSS_PT_panel)
 
 
 def register():

@@ -44,12 +44,15 @@ class Client:
         self.timeout = timeout
 
     # --- plumbing --------------------------------------------------------------------------
-    def request(self, method: str, path: str, body: Any = None) -> bytes:
-        """The reply's bytes; ServerError with the server's own message on an error reply."""
-        data = None if body is None else json.dumps(body).encode()
+    def request(self, method: str, path: str, body: Any = None,
+                content_type: str = "application/json") -> bytes:
+        """The reply's bytes; ServerError with the server's own message on an error reply.
+        `body`: JSON-ready, or bytes sent as they are with `content_type`."""
+        data = body if isinstance(body, bytes) else None if body is None else json.dumps(
+            body).encode()
         headers = {"Accept": "application/json"}
         if data is not None:
-            headers["Content-Type"] = "application/json"
+            headers["Content-Type"] = content_type
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
         req = urllib.request.Request(self.url + path, data=data, method=method, headers=headers)
@@ -78,11 +81,19 @@ class Client:
     def sessions(self) -> list[dict]:
         return list(self.json("GET", "/api/sessions")["sessions"])
 
-    def open_session(self, mesh: str, on_progress: Callable[[dict], None] | None = None,
-                     timeout: float = 3600.0) -> str:
-        """A new session of `mesh`, once its mesh, model and brush are ready (made or
-        restored); returns its id."""
-        reply = self.json("POST", "/api/sessions", {"mesh": mesh})
+    def upload(self, name: str, data: bytes) -> dict:
+        """Send a mesh file (`name` like object.obj); the server checks it. Returns {"upload":
+        digest, "mesh": its mesh id, "faces", ...}."""
+        path = f"/api/uploads?name={urllib.parse.quote(name)}"
+        return json.loads(self.request("POST", path, data, "application/octet-stream"))
+
+    def open_session(self, mesh: str | None = None,
+                     on_progress: Callable[[dict], None] | None = None, timeout: float = 3600.0,
+                     upload: str | None = None) -> str:
+        """A new session of the DAG's `mesh`, or of an `upload` (its digest), once its mesh,
+        model and brush are ready (made or restored); returns its id."""
+        body = {"upload": upload} if upload else {"mesh": mesh}
+        reply = self.json("POST", "/api/sessions", body)
         sid = reply["session"]["id"]
         self.wait(sid, reply["job"], on_progress, timeout)
         return sid
