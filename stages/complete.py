@@ -15,7 +15,10 @@ less detail). The model may come from another mesh (transfer: wire `model` to
 `{from: train.model, mesh: other}`). With `adapt_steps`, a copy of the model is first
 fine-tuned on the test view's own patches (test-time adaptation, `stages.apps.adapt`; on the
 benchmark 500 steps at 3e-4 gave +0.005 SSIM, -0.003 dB and +0.01 SWD for 2-3 minutes per mesh,
-so it is off by default).
+so it is off by default). With `shrink`, the texels not known are moved toward the mean known
+colour by how well the surface predicts this mesh's colour, measured on the known texels by a
+spatial-block cross-validation of the `surface_knn` regression (`stages.apps.shrink`; 1 where
+colour follows curvature and occlusion, 0 where it does not).
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -84,6 +87,9 @@ class CompleteParams(Params):
     adapt_patches: int = Field(256, ge=1, description="patches of the test view the "
                                "adaptation trains on")
     adapt_lr: float = Field(1e-4, gt=0.0, description="AdamW learning rate of the adaptation")
+    shrink: bool = Field(False, description="move the texels not known toward the mean known "
+                         "colour by how well the surface predicts this mesh's colour, "
+                         "cross-validated on the known texels (stages.apps.shrink)")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
 
 
@@ -125,6 +131,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
+    from stages.apps.shrink import shrink_toward_mean
     from stages.apps.sync import sampling_settings
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
@@ -196,11 +203,17 @@ def complete(ctx: Context[CompleteParams]) -> None:
         batches, relaxed = batches + len(plan.batches), relaxed + plan.relaxed
     result = average_completions(results, texels.mapped)
     ctx.log.info("coverage %s; seconds %s", result.coverage, result.seconds)
+    weight = None
+    if p.shrink:
+        weight = _shrink_weight(ctx, mesh, texels.raster, texture, alpha)
+        result = result._replace(
+            texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
-                "prior": "none" if not model.config.geometry_prior else p.prior}
+                "prior": "none" if not model.config.geometry_prior else p.prior,
+                "shrink_weight": weight}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )
@@ -208,6 +221,23 @@ def complete(ctx: Context[CompleteParams]) -> None:
         mesh, caster, texture, result.texture, result.source, np.random.default_rng(ctx.seed)
     )
     save_png(ctx.outputs["preview"], preview)
+
+
+def _shrink_weight(ctx, mesh, raster, texture, alpha) -> float:
+    """`stages.apps.shrink.predictability` of the partial texture, from an rng of its own."""
+    import numpy as np
+
+    from stages.apps.shrink import predictability
+    from stages.baselines.surface import SurfaceData
+    from stages.baselines.surface_knn import texel_features
+    from stages.views.features import surface_features
+
+    rng = np.random.default_rng([ctx.seed, 2])
+    surface = SurfaceData(mesh, raster)
+    weight = predictability(texture, alpha > 0, surface,
+                            texel_features(surface, surface_features(mesh, rng)), rng=rng)
+    ctx.log.info("shrink toward the mean known colour: weight %.3f", weight)
+    return weight
 
 
 def _adapt(ctx, model, objective, mesh, caster, partial, reference, patch):

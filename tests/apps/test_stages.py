@@ -94,6 +94,29 @@ def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
     assert np.abs(a - b)[~known & (done["surface"].alpha > 0)].mean() > 1e-3  # the prior counts
 
 
+def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight(
+        upstream, tiny_model_folder, tmp_path):
+    inputs, mesh = upstream
+    done = {}
+    for shrink in (False, True):
+        params = CompleteParams(brush_patches=16, passes=1, shrink=shrink, **FAST)
+        done[shrink] = read_texture_folder(_run(
+            complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
+            f"shrink{shrink}")["texture"])
+    weight = done[True].coverage["shrink_weight"]
+    assert done[False].coverage["shrink_weight"] is None and 0.0 <= weight <= 1.0
+    from stages.apps.coverage import texel_map
+
+    mapped = texel_map(mesh, SIZE).mapped
+    known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
+                       srgb=False)[..., 0] > 0.5
+    plain, shrunk = done[False].albedo, done[True].albedo
+    assert np.abs(plain - shrunk)[known].max() < 1e-4  # 16-bit PNG rounding
+    mean = plain[known & mapped].mean(axis=0)
+    new = ~known & mapped
+    np.testing.assert_allclose(shrunk[new], mean + weight * (plain[new] - mean), atol=2e-4)
+
+
 def test_complete_at_another_texture_size(upstream, tiny_model_folder, tmp_path):
     inputs, _ = upstream
     params = CompleteParams(

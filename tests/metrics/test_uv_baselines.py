@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from stages import evaluate
+from stages.apps.shrink import predictability, shrink_toward_mean
 from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
 from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
@@ -385,3 +386,39 @@ def test_a_held_out_prior_made_only_where_patches_read_renders_the_same(bumps):
     for g in patches.gbuffers:
         np.testing.assert_array_equal(render_material(g, part).albedo,
                                       render_material(g, full).albedo)
+
+
+def test_predictability_is_near_one_where_colour_follows_the_surface_and_low_where_not(bumps):
+    features = texel_features(bumps.surface,
+                              surface_features(bumps.surface.mesh, np.random.default_rng(0)))
+
+    def weight(partial):
+        return predictability(partial, bumps.known, bumps.surface, features,
+                              rng=np.random.default_rng(1))
+
+    assert weight(bumps.partial) > 0.85  # the colour is a function of convexity
+    # Stripes in height: the curvature and occlusion of a texel say nothing of its colour.
+    y = interpolate(bumps.surface.raster, bumps.surface.mesh.vertices)[..., 1]
+    stripes = np.where(np.sin(40.0 * y)[..., None] > 0, [0.9, 0.8, 0.1], [0.1, 0.3, 0.8])
+    striped = np.where(bumps.known[..., None], stripes, np.nan).astype(np.float32)
+    assert weight(striped) < 0.3
+    flat = np.where(bumps.known[..., None], np.full(3, 0.5), np.nan).astype(np.float32)
+    assert weight(flat) == 0.0  # nothing varies: nothing to scale
+    with pytest.raises(ValueError, match="knows none"):
+        predictability(bumps.partial, np.zeros_like(bumps.known), bumps.surface, features,
+                       rng=np.random.default_rng(1))
+
+
+def test_shrink_toward_mean_keeps_known_texels_and_scales_the_rest(bumps):
+    completed = surface_knn_fill(bumps.partial, bumps.known, bumps.surface,
+                                 rng=np.random.default_rng(0))
+    mean = bumps.partial[bumps.known].mean(axis=0, dtype=np.float64)
+    for w in (0.0, 0.5, 1.0):
+        out = shrink_toward_mean(completed, bumps.known, bumps.surface.mapped, w)
+        assert out.dtype == completed.dtype
+        np.testing.assert_array_equal(out[bumps.known], completed[bumps.known])
+        np.testing.assert_allclose(out[bumps.unseen], mean + w * (completed[bumps.unseen] - mean),
+                                   atol=1e-6)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match=r"shrink weight must be in \[0, 1\]"):
+            shrink_toward_mean(completed, bumps.known, bumps.surface.mapped, bad)
