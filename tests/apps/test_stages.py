@@ -104,7 +104,8 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
             complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
             f"shrink{shrink}")["texture"])
     weight = done[True].coverage["shrink_weight"]
-    assert done[False].coverage["shrink_weight"] is None and 0.0 <= weight <= 1.0
+    # below 1 (0 here: the scene's texture does not follow curvature), so the check bites
+    assert done[False].coverage["shrink_weight"] is None and 0.0 <= weight < 1.0, weight
     from stages.apps.coverage import texel_map
 
     mapped = texel_map(mesh, SIZE).mapped
