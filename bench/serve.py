@@ -5,9 +5,12 @@ while `--clients` clients each hold the session's WebSocket and send a trivial r
 (`GET /api/sessions/ID`) every `--interval` seconds. Prints the seconds from the fill request
 to its first progress event and to its `done` event, the p50 / p95 latency of the trivial
 requests while the fill ran, and how many clients saw the fill finish, as one JSON line.
+With `--upload FILE` the session is of that mesh file, uploaded first (`POST /api/uploads`):
+`open_s` is then the DAG's stages run on a mesh the store has never seen, `upload_s` the
+upload and its check.
 
-    python bench/serve.py [--dag DAG --mesh ID] [--store PATH] [--fraction 0.1] [--clients 4]
-                          [--interval 0.25] [--params JSON] [--pause SECONDS]
+    python bench/serve.py [--dag DAG --mesh ID | --upload FILE] [--store PATH] [--fraction 0.1]
+                          [--clients 4] [--interval 0.25] [--params JSON] [--pause SECONDS]
 
 Without --store the store is a fresh temporary one (with `--store`, e.g. make demo's `artifacts`,
 the session opens from its runs, and a fill it has made before is restored: `fill_computed` is
@@ -79,6 +82,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dag", type=Path, help="DAG file (default: the tests' tiny DAG)")
     ap.add_argument("--mesh", default="ball", help="mesh id of the DAG")
+    ap.add_argument("--upload", type=Path, help="a mesh file to upload and open instead")
     ap.add_argument("--fraction", type=float, default=0.1, help="share of faces to fill")
     ap.add_argument("--clients", type=int, default=4, help="clients while the fill runs")
     ap.add_argument(
@@ -133,10 +137,18 @@ def main() -> None:
                         raise SystemExit("gloss serve did not start") from None
                     time.sleep(0.2)
             # 1. open a session (runs or restores the DAG's mesh, model and brush)
+            upload_s, session = None, {"mesh": args.mesh}
+            if args.upload:
+                start = time.perf_counter()
+                sent = client.post(f"{base}/api/uploads", params={"name": args.upload.name},
+                                   content=args.upload.read_bytes(), timeout=120)
+                if sent.status_code != 201:
+                    raise SystemExit(f"the upload was refused: {sent.text}")
+                upload_s, session = time.perf_counter() - start, {"upload": sent.json()["upload"]}
             start = time.perf_counter()
-            created = client.post(f"{base}/api/sessions", json={"mesh": args.mesh}).json()
+            created = client.post(f"{base}/api/sessions", json=session).json()
             sid = created["session"]["id"]
-            opened = _wait_job(client, base, sid, created["job"])
+            opened = _wait_job(client, base, sid, created["job"], timeout=3600)
             if opened["state"] != "done":
                 raise SystemExit(f"opening the session failed: {opened.get('error')}")
             open_s = time.perf_counter() - start
@@ -204,6 +216,8 @@ def main() -> None:
     figures = {
         "bench": "serve",
         "dag": str(args.dag or "tests' tiny DAG"),
+        "upload": args.upload.name if args.upload else None,
+        "upload_s": round(upload_s, 2) if upload_s is not None else None,
         "faces": len(faces),
         "open_s": round(open_s, 2),
         "pause_s": args.pause,
