@@ -7,7 +7,10 @@
   metallic maps, recognised by file name) tiled over a flat square; with roughness or metallic
   maps the brush also carries the packed (metallic, roughness, 0) material channel.
 - `source: mesh`: the texture of a prepared mesh; wire `mesh` to another mesh's artifact
-  (`inputs: {mesh: {from: prepare_mesh.mesh, mesh: spot}}`) for texture transfer.
+  (`inputs: {mesh: {from: prepare_mesh.mesh, mesh: spot}}`) for texture transfer. `texture`
+  names a texture folder of that mesh (`albedo.png`, as `complete` and `fill` write it) to
+  sample instead of the mesh's own texture, and `faces` restricts the patches to a region of
+  it (what `gloss serve` does for a brush from the current texture).
 
 Output: `brush`, a folder (patches.npz + brush.json) that `stages.apps.brush.load_brush` reads.
 """
@@ -29,7 +32,12 @@ class MakeBrushParams(Params):
         None, description="view id for source 'view' (default: the first partial texture)"
     )
     faces: ExternalPath | None = Field(
-        None, description="source 'view': face list file restricting the patches (user-guided)"
+        None, description="source 'view' or 'mesh': face list file restricting the patches "
+        "(user-guided)"
+    )
+    texture: ExternalPath | None = Field(
+        None, description="source 'mesh': a texture folder of the mesh (albedo.png, as "
+        "complete and fill write) instead of the mesh's own texture"
     )
     material: ExternalPath | None = Field(
         None, description="source 'material': folder with albedo (+ normal, roughness, metallic)"
@@ -48,8 +56,12 @@ class MakeBrushParams(Params):
             raise ValueError("source 'material' needs material: the folder of the maps")
         if self.source != "material" and self.material is not None:
             raise ValueError(f"material is only read by source 'material', not {self.source!r}")
-        if self.source != "view" and (self.faces is not None or self.view is not None):
-            raise ValueError(f"view and faces are only read by source 'view', not {self.source!r}")
+        if self.source != "view" and self.view is not None:
+            raise ValueError(f"view is only read by source 'view', not {self.source!r}")
+        if self.source == "material" and self.faces is not None:
+            raise ValueError("faces are read by sources 'view' and 'mesh', not 'material'")
+        if self.source != "mesh" and self.texture is not None:
+            raise ValueError(f"texture is only read by source 'mesh', not {self.source!r}")
         return self
 
 
@@ -67,7 +79,12 @@ def make_brush(ctx: Context[MakeBrushParams]) -> None:
     import json
     from pathlib import Path
 
-    from stages.apps.artifacts import read_camera, read_faces, read_partial_view
+    from stages.apps.artifacts import (
+        read_camera,
+        read_faces,
+        read_partial_view,
+        read_texture_folder,
+    )
     from stages.apps.brush import (
         PatchSampling,
         brush_from_material,
@@ -90,7 +107,10 @@ def make_brush(ctx: Context[MakeBrushParams]) -> None:
         )
     elif p.source == "mesh":
         prepared = load_prepared(ctx.inputs["mesh"])
-        brush = brush_from_mesh(prepared.mesh, prepared.texture, ctx.rng, sampling)
+        texture = (prepared.texture if p.texture is None
+                   else read_texture_folder(p.texture).albedo)
+        brush = brush_from_mesh(prepared.mesh, texture, ctx.rng, sampling,
+                                faces=None if p.faces is None else read_faces(p.faces))
     else:
         folder, cameras = ctx.inputs["partial_textures"], ctx.inputs["cameras"]
         if folder is None or cameras is None:

@@ -301,13 +301,15 @@ def brush_from_mesh(
     rng: np.random.Generator,
     sampling: PatchSampling = PatchSampling(),
     material: np.ndarray | None = None,
+    faces: Sequence[int] | np.ndarray | None = None,
 ) -> Brush:
-    """A brush from the full texture of another (or the same) mesh.
+    """A brush from the texture of another (or the same) mesh, or from a region of it.
 
     mesh     : that mesh (working frame)
     texture  : (T, T, 3) float linear albedo texture of `mesh`; None is an error (a mesh
                without a texture has nothing to sample)
     material : optional (T', T', 3) packed material texture of `mesh`
+    faces    : optional face indices: cameras only on these faces (a region of the texture)
     The reference image is a render of the textured mesh from one global camera.
     """
     if texture is None:
@@ -318,8 +320,14 @@ def brush_from_mesh(
     caster = RayCaster(mesh)
     has_uv_area = np.abs(mesh.uv_face_areas) > 0
     weights = np.where(has_uv_area, mesh.face_areas, 0.0)
+    if faces is not None:
+        keep = np.zeros(len(weights), dtype=bool)
+        keep[check_faces(faces, len(mesh.faces))] = True
+        weights = np.where(keep, weights, 0.0)
     if not weights.sum() > 0:
-        raise ValueError("the mesh has no face with UV area: it cannot carry a texture")
+        raise ValueError("the mesh has no face with UV area: it cannot carry a texture"
+                         if faces is None else "none of the selected faces has UV area: "
+                         "select faces the texture covers")
     camera = sample_global_cameras(1, rng, resolution=2 * REFERENCE_SIZE)[0]
     view = render_material(render_gbuffer(mesh, camera, caster), texture).albedo
     reference = cv2.resize(view, (REFERENCE_SIZE, REFERENCE_SIZE), interpolation=cv2.INTER_AREA)
@@ -335,7 +343,7 @@ def brush_from_mesh(
         None,
         material,
         min_known=0.0,
-        info={},
+        info={} if faces is None else {"faces": int(np.count_nonzero(weights))},
     )
 
 

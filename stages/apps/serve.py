@@ -19,7 +19,8 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     GET    /api/sessions/{id}                   history, cursor, brushes, exports, queue
     DELETE /api/sessions/{id}                   cancel its jobs, unpin its runs
     POST   /api/sessions/{id}/fill              {"faces": [int], "brush": NAME?, "params": {}}
-    POST   /api/sessions/{id}/brush             {"name": NAME, "faces": [int], "view": ID?}
+    POST   /api/sessions/{id}/brush             {"name": NAME, "faces": [int], "view": ID?,
+                                                 "source": "view" | "texture"}
     POST   /api/sessions/{id}/export            {"formats": ["glb" | "usdz"]}
     POST   /api/sessions/{id}/undo | /redo      queued like the others
     POST   /api/sessions/{id}/cancel            {"job": ID?}: that job, or all of the session's
@@ -55,7 +56,7 @@ from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from stages.apps.sessions import MAX_WORKERS, Base, Job, SessionManager
@@ -96,9 +97,18 @@ class Fill(_Request):
 class Brush(_Request):
     type: Literal["brush"] = "brush"
     name: str = Field(pattern=NAME)
-    faces: Faces = Field(description="faces of the view whose texture the brush samples")
+    faces: Faces = Field(description="faces whose texture the brush samples")
+    source: Literal["view", "texture"] = Field(
+        "view", description="the faces as a view sees them, or in the session's current texture")
     view: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
     params: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _view_of_a_view(self) -> Brush:
+        if self.source == "texture" and self.view is not None:
+            raise ValueError("view: a brush from the current texture reads no view; leave it "
+                             "out or use source 'view'")
+        return self
 
 
 class Export(_Request):

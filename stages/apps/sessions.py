@@ -454,6 +454,23 @@ class SessionManager:
             worker.stop()
         self._release(session.keys())
 
+    def copy_texture(self, session: Session, folder: Path) -> Path:
+        """A texture folder's albedo and alpha copied into a content-named folder of the
+        session (a brush's `texture`: it stays while the session does, whatever becomes of
+        the run that made it)."""
+        import shutil
+
+        digest = blake3((folder / "albedo.png").read_bytes()).hexdigest()[:32]
+        path = self.root / session.id / "textures" / digest
+        if not path.exists():
+            tmp = path.with_name(f".{digest}.tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+            for name in ("albedo.png", "alpha.png"):
+                shutil.copyfile(folder / name, tmp / name)
+            tmp.rename(path)
+        return path
+
     def write_faces(self, session: Session, faces: list[int]) -> Path:
         """The face list as a content-named file of the session folder (the fill's `faces`)."""
         text = " ".join(str(f) for f in faces) + "\n"
@@ -621,11 +638,15 @@ class SessionManager:
 
     def _brush(self, session: Session, job: Job) -> dict[str, Any]:
         """A brush from the faces of a view (make_brush's source 'view' with `faces`), wired as
-        the DAG's brush instance is."""
+        the DAG's brush instance is, or from the faces of the current texture (source 'mesh'
+        with that texture folder: a published output, so undo and later fills leave the brush
+        as it was made)."""
         from pipeline.dag import load_dag
 
         request = job.request
         dag = load_dag(self.dag_path)
+        if request.get("source") == "texture":
+            return self._brush_from_texture(session, job, dag)
         brush = dag.instances[session.base.brush]
         wiring = {}
         for name, w in brush.wiring.items():
@@ -649,7 +670,28 @@ class SessionManager:
         params.pop("material", None)
         if request.get("view") is not None:
             params["view"] = request["view"]
-        name = request["name"]
+        return self._make_brush(session, job, params, wiring)
+
+    def _brush_from_texture(self, session: Session, job: Job, dag: Any) -> dict[str, Any]:
+        texture = session.texture_record()
+        if texture is None:
+            raise LookupError("the session has no texture yet: fill some faces first, or make "
+                              "the brush from a view (source 'view')")
+        params = {
+            **{k: v for k, v in dag.instances[session.base.brush].params.items()
+               if k in ("patches", "resolution", "distance")},
+            **job.request.get("params", {}),
+            "source": "mesh",
+            "texture": str(self.copy_texture(session, self.store.output_path(texture))),
+            "faces": str(self.write_faces(session, job.request["faces"])),
+        }
+        params.pop("min_known", None)  # a texture is known everywhere
+        return self._make_brush(session, job, params,
+                                {"mesh": _wire_spec(session.base.mesh, "mesh")})
+
+    def _make_brush(self, session: Session, job: Job, params: dict[str, Any],
+                    wiring: dict[str, Any]) -> dict[str, Any]:
+        name = job.request["name"]
         spec = {
             "name": f"serve_brush_{name}",
             "stage": "make_brush",

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,6 +126,26 @@ def test_a_brush_from_a_region_of_a_view_is_used_by_a_fill(session):
     reply = client.post(f"/api/sessions/{sid}/fill", json={"faces": [0], "brush": "nope"})
     job = _wait(client, sid, reply.json()["job"])
     assert job["state"] == "failed" and "no brush 'nope'" in job["error"]
+
+
+def test_a_brush_from_a_region_of_the_current_texture_samples_that_texture(session):
+    sid, after_a, _, app, client = session
+    reply = client.post(f"/api/sessions/{sid}/brush",
+                        json={"name": "filled", "faces": FACES_A, "source": "texture"})
+    assert reply.status_code == 202, reply.text
+    assert _wait(client, sid, reply.json()["job"])["state"] == "done"
+    manager = app.app.state.manager
+    step = manager.get(sid).brushes["filled"]
+    brush = load_brush(manager.store.output_path(step.outputs["brush"]))
+    assert brush.source == "mesh" and 0 < brush.info["faces"] <= len(FACES_A)
+    # it sampled the texture after fill A, copied into the session folder byte for byte
+    copied = Path(step.params["texture"])
+    assert copied.is_relative_to(manager.root / sid)
+    assert (copied / "albedo.png").read_bytes() == after_a
+    assert client.get(f"/api/sessions/{sid}").json()["session"]["brushes"] == ["filled", "region"]
+    refused = client.post(f"/api/sessions/{sid}/brush", json={
+        "name": "x", "faces": FACES_A, "source": "texture", "view": "view-0000"})
+    assert refused.status_code == 422 and "reads no view" in refused.json()["error"]
 
 
 def test_fill_changes_the_selection_only_and_undo_restores_it(session):
@@ -521,6 +542,18 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             assert filled["history"][-1]["brush"] == "picked"
             assert "picked" in filled["brushes"]
             assert browser.find_element(By.ID, "count").text == "0"  # the selection clears
+            # a reference from a region of the current texture (the faces just filled)
+            assert paint(0, 0) > 0
+            from selenium.webdriver.support.ui import Select
+
+            Select(browser.find_element(By.ID, "refsource")).select_by_value("texture")
+            browser.find_element(By.ID, "refname").clear()
+            browser.find_element(By.ID, "refname").send_keys("retexture")
+            browser.find_element(By.ID, "reference").click()
+            wait.until(lambda d: d.find_element(By.ID, "brush").get_attribute("value")
+                       == "retexture")  # picked for the next fills once made
+            made = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            assert "retexture" in made["brushes"] and made["cursor"] == filled["cursor"]
             browser.find_element(By.ID, "undo").click()
             wait.until(lambda d: "undo done" in d.find_element(By.ID, "status").text)
             state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
@@ -702,6 +735,10 @@ def test_an_uploaded_mesh_is_checked_stored_and_filled(served):
         assert state["mesh"] == upload["mesh"] and state["faces"] == len(mesh.faces)
         working = client.get(f"/api/sessions/{sid}/mesh.json").json()
         assert len(working["faces"]) == len(mesh.faces)
+        early = client.post(f"/api/sessions/{sid}/brush",
+                            json={"name": "t", "faces": [0, 1], "source": "texture"})
+        job = _wait(client, sid, early.json()["job"])
+        assert job["state"] == "failed" and "no texture yet" in job["error"], job
         fill = client.post(f"/api/sessions/{sid}/fill",
                            json={"faces": list(range(30)), "params": FAST})
         assert _wait(client, sid, fill.json()["job"])["state"] == "done"

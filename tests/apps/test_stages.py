@@ -161,11 +161,38 @@ def test_make_brush_from_each_source(upstream, tmp_path):
     assert load_brush(mesh["brush"]).source == "mesh"
 
 
+def test_make_brush_from_a_region_of_a_texture_folder_samples_only_it(upstream, tmp_path):
+    from stages.apps.artifacts import TextureArtifact, write_texture_folder
+    from stages.apps.coverage import texel_map
+
+    inputs, mesh = upstream
+    # a texture red on the faces of one half of the ball and blue elsewhere
+    texels = texel_map(mesh, SIZE)
+    red_faces = np.flatnonzero(mesh.vertices[mesh.faces].mean(axis=1)[:, 0] > 0.1)
+    red = np.isin(texels.raster.face_id, red_faces)
+    albedo = np.where(red[..., None], [0.8, 0.1, 0.1], [0.1, 0.1, 0.8]).astype(np.float32)
+    folder = tmp_path / "texture"
+    write_texture_folder(folder, TextureArtifact(albedo, np.ones((SIZE, SIZE), np.float32), {}))
+    faces = tmp_path / "faces.txt"
+    faces.write_text(" ".join(str(f) for f in red_faces[:60]))
+    params = MakeBrushParams(source="mesh", texture=folder, faces=faces, patches=6, resolution=16,
+                             distance=0.1)
+    brush = load_brush(_run(make_brush, params, inputs, tmp_path, "region")["brush"])
+    assert brush.source == "mesh" and brush.info["faces"] == 60
+    on = brush.coverage > 0
+    colours = brush.albedo[on]
+    assert (colours[:, 0] > colours[:, 2]).mean() > 0.8  # the red region's texture, mostly
+    with pytest.raises(ValueError, match="texture is only read by source 'mesh'"):
+        MakeBrushParams(source="view", texture=folder)
+    with pytest.raises(ValueError, match="faces are read by sources 'view' and 'mesh'"):
+        MakeBrushParams(source="material", material=tmp_path, faces=faces)
+
+
 def test_make_brush_errors_name_the_fix(upstream, tmp_path):
     inputs, _ = upstream
     with pytest.raises(ValueError, match="source 'material' needs material"):
         MakeBrushParams(source="material")
-    with pytest.raises(ValueError, match="only read by source 'view'"):
+    with pytest.raises(ValueError, match="view is only read by source 'view'"):
         MakeBrushParams(source="mesh", view="view-0001")
     untextured = tmp_path / "untextured"
     write_prepared(untextured, bumpy_ball(), None, SIZE)

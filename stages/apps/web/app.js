@@ -233,8 +233,9 @@ $("fill").onclick = () => {
   send({ type: "fill", faces: [...selected], brush: $("brush").value || null, params });
 };
 $("reference").onclick = () => {
-  if (!selected.size) return status("select the reference faces first (faces the view sees)");
-  send({ type: "brush", name: $("refname").value, faces: [...selected] });
+  if (!selected.size) return status("select the reference faces first");
+  send({ type: "brush", name: $("refname").value, faces: [...selected],
+         source: $("refsource").value });
 };
 $("undo").onclick = () => send({ type: "undo" });
 $("redo").onclick = () => send({ type: "redo" });
