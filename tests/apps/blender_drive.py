@@ -59,6 +59,9 @@ check(bpy.ops.gloss.undo(wait=True))
 record["undone"] = material_image(obj)
 check(bpy.ops.gloss.redo(wait=True))
 record["redone"] = material_image(obj)
+# a reference from the filled faces in the current texture
+settings.reference_source, settings.brush_name = "texture", "retexture"
+check(bpy.ops.gloss.reference(wait=True))
 # an object of one's own: sent (uploaded), its session opened, a fill on it
 bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8)
 mine = bpy.context.active_object

@@ -55,6 +55,10 @@ class GlossSettings(bpy.types.PropertyGroup):
     view: bpy.props.StringProperty(name="View", default="",
                                    description="view the reference faces are seen in (empty: "
                                    "the DAG's brush view)")
+    reference_source: bpy.props.EnumProperty(
+        name="From", default="view",
+        items=[("view", "View", "the selected faces as the view sees them"),
+               ("texture", "Texture", "the selected faces in the session's current texture")])
     params: bpy.props.StringProperty(name="Parameters", default="{}",
                                      description='other fill parameters as JSON, e.g. '
                                      '{"steps": 10} (the fill stage\'s)')
@@ -330,15 +334,15 @@ class GLOSS_OT_fill(_JobOperator):
 class GLOSS_OT_reference(_JobOperator):
     bl_idname = "gloss.reference"
     bl_label = "Make reference"
-    bl_description = ("Make a brush from the texture the view sees on the selected faces; "
-                      "the next fills use it")
+    bl_description = ("Make a brush from the selected faces, as the view sees them or in the "
+                      "current texture; the next fills use it")
 
     def start(self, context, client, sid):
         s = _settings(context)
         faces = selected_faces(_session_object(context))
         if not faces:
             raise ServerError("no face selected: select the reference faces in Edit Mode")
-        job = client.brush(sid, s.brush_name, faces, s.view or None)
+        job = client.brush(sid, s.brush_name, faces, s.view or None, s.reference_source)
         s.brush = s.brush_name
         return job
 
@@ -393,9 +397,11 @@ class GLOSS_PT_panel(bpy.types.Panel):
             box = layout.box()
             box.label(text=f"session {obj['gloss_session'][:8]}")
             col = box.column(align=True)
-            col.label(text="Reference from a view:")
+            col.label(text="Reference:")
             col.prop(s, "brush_name")
-            col.prop(s, "view")
+            col.row().prop(s, "reference_source", expand=True)
+            if s.reference_source == "view":
+                col.prop(s, "view")
             col.operator("gloss.reference", icon="EYEDROPPER")
             col = box.column(align=True)
             col.prop(s, "brush", text="Brush")

@@ -123,11 +123,13 @@ class Client:
             body["brush"] = brush
         return self.json("POST", f"/api/sessions/{_quote(sid)}/fill", body)["job"]
 
-    def brush(self, sid: str, name: str, faces: list[int], view: str | None = None) -> str:
-        """Queue a brush `name` sampled from `faces` of a view (the DAG's brush view when
-        None); returns the job id."""
-        body: dict[str, Any] = {"name": name, "faces": [int(f) for f in faces]}
-        if view:
+    def brush(self, sid: str, name: str, faces: list[int], view: str | None = None,
+              source: str = "view") -> str:
+        """Queue a brush `name` sampled from `faces` as a view sees them (the DAG's brush view
+        when `view` is None) or, with source "texture", in the session's current texture;
+        returns the job id."""
+        body: dict[str, Any] = {"name": name, "faces": [int(f) for f in faces], "source": source}
+        if view and source == "view":
             body["view"] = view
         return self.json("POST", f"/api/sessions/{_quote(sid)}/brush", body)["job"]
 
