@@ -50,13 +50,19 @@ class QuietDisplay:
 
 
 class _Eta:
-    """ETA from the mean seconds of runs executed so far, per stage, over the pending ones."""
+    """ETA from the mean seconds of runs executed so far, per stage, over the pending ones; for a
+    stage none of whose runs has finished yet, the mean of its runs' `last_seconds` (their last
+    runs in this DAG, from the store)."""
 
     def __init__(self, nodes: list[Node], slots: int):
         self.pending: dict[str, int] = defaultdict(int)
+        last: dict[str, list[float]] = defaultdict(list)
         for n in nodes:
             self.pending[n.instance.name] += 1
+            if getattr(n, "last_seconds", None) is not None:
+                last[n.instance.name].append(n.last_seconds)
         self.seconds: dict[str, list[float]] = defaultdict(list)
+        self.last = dict(last)
         self.slots = max(slots, 1)
 
     def done(self, node: Node) -> None:
@@ -66,8 +72,9 @@ class _Eta:
 
     def eta(self, running: dict[str, dict | None] | None = None) -> tuple[float, bool] | None:
         """(seconds, complete): a running run counts with the time its own progress says it
-        has left, every other pending run with its stage's mean so far; complete is False
-        while some pending stage has neither (the estimate is then a lower bound)."""
+        has left, every other pending run with its stage's mean so far (or, before any, its
+        last runs' in this DAG); complete is False while some pending stage has none of these
+        (the estimate is then a lower bound)."""
         total, known, complete, longest = 0.0, False, True, 0.0
         pending = dict(self.pending)
         for node_id, state in (running or {}).items():
@@ -79,7 +86,7 @@ class _Eta:
                 longest = max(longest, left)
                 known = True
         for name, count in pending.items():
-            times = self.seconds.get(name)
+            times = self.seconds.get(name) or self.last.get(name)
             if count and times:
                 total += count * sum(times) / len(times)
                 known = True

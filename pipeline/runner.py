@@ -18,7 +18,7 @@ import contextlib
 import gc
 import graphlib
 import time
-from collections import deque
+from collections import defaultdict, deque
 from collections.abc import Iterable
 from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, Future, wait
 from dataclasses import dataclass, field
@@ -175,6 +175,20 @@ class Runner:
             return NodeStatus(node, "cached", [])
         return NodeStatus(node, "will-run", self._reasons(node))
 
+    def _last_seconds(self, per_instance: int = 3) -> None:
+        """`node.last_seconds` from the manifests of the last runs recorded in this DAG, for at
+        most `per_instance` nodes of each stage instance (the ETA's guess for an instance none of
+        whose runs has finished yet in this run; a few manifests, whatever the DAG's size)."""
+        asked: dict[str, int] = defaultdict(int)
+        for node in self.plan.nodes:
+            prev = self.state["nodes"].get(node.id)
+            if prev is None or asked[node.instance.name] >= per_instance:
+                continue
+            asked[node.instance.name] += 1
+            manifest = self.store.read_manifest(prev["key"]) or {}
+            seconds = manifest.get("timings", {}).get("seconds")
+            node.last_seconds = float(seconds) if isinstance(seconds, int | float) else None
+
     def _reasons(self, node: Node) -> list[str]:
         if node.instance.name in self.force:
             return ["forced"]
@@ -231,6 +245,7 @@ class Runner:
         used = 0
         waiting: str | None = None  # why the next run waits for the machine's slots
         stopping = False
+        self._last_seconds()
         self.display.start(self.plan.nodes)
 
         last_save = time.monotonic()
@@ -298,6 +313,8 @@ class Runner:
                     show_waiting(None)
                     queue.popleft()
                     cpus = need if machine else node.instance.stage.resources.cpus
+                    node.state = "running"
+                    self.display.node_started(node)  # before submit: inline runs there
                     future = self.executor.submit(self._spec(node, cpus))
                     if grant is not None:  # given back as soon as the run ends
                         future.add_done_callback(lambda _, g=grant: g.release())
@@ -305,8 +322,6 @@ class Runner:
                     by_key[node.key] = future
                     held[future] = (need, grant)
                     used += need
-                    node.state = "running"
-                    self.display.node_started(node)
                     if future.done():  # ran in the driver (inline): record it before the next
                         break
                 if not running:

@@ -37,6 +37,7 @@ from typing import Any
 
 from blake3 import blake3
 
+from pipeline.display import QuietDisplay
 from pipeline.store import Store, atomic_write
 
 SESSION_RE = re.compile(r"^[0-9a-f]{32}$")
@@ -228,8 +229,8 @@ def _warm_up() -> None:
 
 def run_job(job: dict[str, Any], conn: Any) -> None:
     """Run `job["targets"]` of the DAG plus `job["instances"]` for one mesh as pinned runs;
-    send ("keys", {node: key}) of the runs that will compute, then ("done", {instance: {"key",
-    "outputs"}}) or ("error", message)."""
+    send ("keys", {node: key}) of the runs that will compute, and of each later run as it
+    starts, then ("done", {instance: {"key", "outputs"}}) or ("error", message)."""
     try:
         conn.send(("done", _run(job, conn)))
     except Exception as exc:  # reported to the server; the worker goes on
@@ -306,6 +307,7 @@ def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
             spec["name"], load_stage("stages", spec["stage"]), spec["params"], wiring, meshes=[mesh]
         )
     dag = dataclasses.replace(dag, name=job["dag_name"], instances=instances, _params_cache={})
+    display = _KeysAsTheyStart(conn)
     runner = Runner(
         dag,
         Store(job["store"]),
@@ -313,12 +315,13 @@ def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
         targets=job["targets"],
         meshes=[mesh],
         pinned=job["pinned"],
+        display=display,
     )
     by_id = runner.plan.by_id()
     will_run = {
         s.node.id: s.node.key for s in runner.status() if s.state == "will-run" and s.node.key
     }
-    conn.send(("keys", will_run))
+    display.send(will_run)
     summary = runner.run()
     if not summary.ok:
         failed = summary.failures[0] if summary.failures else None
@@ -330,6 +333,23 @@ def _run(job: dict[str, Any], conn: Any) -> dict[str, Any]:
         node = by_id[f"{target}@{mesh}"]
         result[target] = {"key": node.key, "outputs": node.outputs}
     return result
+
+
+class _KeysAsTheyStart(QuietDisplay):
+    """Sends ("keys", {node: key}): those of the runs known to compute before the run starts,
+    then each run's as it starts if not sent before (a run downstream of one that computes has
+    no key until its inputs exist: an upload's training)."""
+
+    def __init__(self, conn: Any):
+        self.conn, self.sent = conn, {}
+
+    def send(self, keys: dict[str, str]) -> None:
+        self.sent.update(keys)
+        self.conn.send(("keys", keys))
+
+    def node_started(self, node: Any) -> None:
+        if node.key and node.id not in self.sent:
+            self.send({node.id: node.key})
 
 
 # --- jobs and the manager ----------------------------------------------------------------------
@@ -800,8 +820,8 @@ class SessionManager:
                     ) from None
                 if message is not None:
                     kind, payload = message
-                    if kind == "keys":
-                        keys = payload
+                    if kind == "keys":  # at the start, then each run's as it starts
+                        keys = {**keys, **payload}
                         self.emit(session.id, job.event(type="runs", runs=keys))
                     elif kind == "done":
                         done = True

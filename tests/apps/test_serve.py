@@ -750,6 +750,33 @@ def test_an_uploaded_mesh_is_checked_stored_and_filled(served):
         assert listed[sid]["mesh"] == upload["mesh"] and listed[sid]["cursor"] == 1
 
 
+def test_a_job_sends_the_key_of_each_run_as_it_starts(tmp_path, monkeypatch):
+    """In a fresh store only prepare_mesh's key is known before the job runs (train's follows
+    from its output); the key of every run that computes still reaches the server, so that its
+    progress does (an upload's opening trains)."""
+    from stages.apps.sessions import run_job
+
+    monkeypatch.setenv("GLOSS_SLOT_DIR", str(tmp_path / "slots"))
+    (tmp_path / "dag.yaml").write_text(DAG)
+
+    class Pipe(list):
+        send = list.append
+
+    sent = Pipe()
+    run_job({"dag": str(tmp_path / "dag.yaml"), "dag_name": "keys", "store": str(tmp_path / "s"),
+             "mesh": "ball", "upload": None, "targets": ["train", "make_brush"],
+             "instances": [], "pinned": False}, sent)
+    kinds = [kind for kind, _ in sent]
+    assert kinds[0] == "keys" and kinds[-1] == "done", sent
+    first = sent[0][1]
+    assert set(first) == {"prepare_mesh@ball"}
+    streamed = {node: key for kind, keys in sent[1:-1] if kind == "keys"
+                for node, key in keys.items()}
+    assert {"train@ball", "views@ball", "make_brush@ball"} <= set(streamed)
+    assert not set(streamed) & set(first)  # each key once
+    assert sent[-1][1]["train"]["key"] == streamed["train@ball"]
+
+
 def test_hostile_uploads_are_refused_and_leave_nothing(served):
     import os
 

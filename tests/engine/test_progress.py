@@ -76,6 +76,35 @@ def test_the_overall_eta_counts_running_stages_before_any_finished():
     assert eta.eta() is None  # nothing left to estimate
 
 
+def test_before_a_stage_runs_here_the_eta_takes_its_last_runs_in_this_dag():
+    from pipeline.display import _Eta
+
+    nodes = [_node("train", "a"), _node("train", "b"), _node("export", "a")]
+    nodes[0].last_seconds, nodes[2].last_seconds = 60.0, 2.0  # train@b: no record
+    eta = _Eta(nodes, slots=1)
+    assert eta.eta() == (122.0, True)  # both trains at train@a's 60 s, export 2 s
+    eta.done(_node("train", "a", seconds=30.0))  # measured here: the measurement wins
+    assert eta.eta() == (32.0, True)
+
+
+def test_the_runner_reads_the_last_seconds_of_a_few_runs_per_instance(env):
+    import json
+
+    env.run()
+    recorded = env.store.read_dag_state("t")["nodes"]
+    seconds = {node: json.loads(env.store.manifest_path(r["key"]).read_text())["timings"]
+               ["seconds"] for node, r in recorded.items()}
+    env.write(env.dag_path.read_text().replace("double: {}", "double: {params: {factor: 3}}"))
+    runner = env.runner()
+    runner._last_seconds(per_instance=1)
+    by_id = runner.plan.by_id()
+    for instance in ("source", "double", "length", "tail"):
+        got = {m: by_id[f"{instance}@{m}"].last_seconds for m in "ab"}
+        assert got["a"] == pytest.approx(seconds[f"{instance}@a"]) and got["b"] is None
+    summary = runner.run()  # and the run goes on as before
+    assert env.ran(summary) == {"double@a", "double@b", "length@a", "length@b"}
+
+
 def test_the_overall_eta_is_never_below_the_longest_running_run():
     from pipeline.display import _Eta
 
