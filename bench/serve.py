@@ -3,7 +3,8 @@
 Opens a session, then fills about `--fraction` of the mesh's faces (a patch around one face)
 while `--clients` clients each hold the session's WebSocket and send a trivial request
 (`GET /api/sessions/ID`) every `--interval` seconds. Prints the seconds from the fill request
-to its first progress event and to its `done` event, the p50 / p95 latency of the trivial
+to its first progress event (the bar opening with its total, once the fill is planned), to the
+first event with a batch done, and to its `done` event, the p50 / p95 latency of the trivial
 requests while the fill ran, and how many clients saw the fill finish, as one JSON line.
 With `--upload FILE` the session is of that mesh file, uploaded first (`POST /api/uploads`):
 `open_s` is then the DAG's stages run on a mesh the store has never seen, `upload_s` the
@@ -161,6 +162,7 @@ def main() -> None:
             saw_done = [False] * args.clients
             fill_done = threading.Event()
             first_progress: list[float] = []
+            first_batch: list[float] = []  # the first progress event with work done
             computed: list[int] = []  # runs the fill computes (none: restored from the store)
             t0 = [0.0]
 
@@ -176,6 +178,9 @@ def main() -> None:
                             computed.append(len(event["runs"]))
                         if event["type"] == "progress" and not first_progress:
                             first_progress.append(time.perf_counter() - t0[0])
+                        if (event["type"] == "progress" and event.get("done") and
+                                not first_batch):
+                            first_batch.append(time.perf_counter() - t0[0])
                         if event["type"] in ("done", "failed", "cancelled"):
                             saw_done[i] = event["type"] == "done"
                             fill_done.set()
@@ -222,6 +227,7 @@ def main() -> None:
         "open_s": round(open_s, 2),
         "pause_s": args.pause,
         "first_progress_s": round(first_progress[0], 2) if first_progress else None,
+        "first_batch_s": round(first_batch[0], 2) if first_batch else None,
         "fill_done_s": round(done_s, 2),
         "fill_computed": bool(computed and max(computed)),  # false: a cache hit, not a fill
         "trivial_requests": len(latencies),

@@ -58,7 +58,7 @@ if TYPE_CHECKING:
     from stages.model.objective import Objective
 
 Progress = Callable[[int, int], None]
-"""(batches done, batches in all), called after each batch."""
+"""(batches done, batches in all), called with 0 before the first batch and after each."""
 
 
 # Texel sources in `CompletionResult.source` (and `FillResult.source`).
@@ -237,6 +237,8 @@ def complete_texture(
     source = np.where(filled, KNOWN, EMPTY).astype(np.uint8)
     seconds = {"render": 0.0, "diffusion": 0.0, "sync": 0.0, "backprojection": 0.0, "seal": 0.0}
     features = conditioning_features(mesh) if model.config.surface_features else None
+    if progress is not None:  # the bar opens with its total before the first batch
+        progress(0, len(plan.batches))
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,

@@ -236,6 +236,8 @@ def fill_texture(
     source = np.full(t * t, EMPTY, dtype=np.uint8)
     seconds = {"render": 0.0, "diffusion": 0.0, "sync": 0.0, "backprojection": 0.0, "seal": 0.0}
     features = conditioning_features(mesh) if model.config.surface_features else None
+    if progress is not None:  # the bar opens with its total before the first batch
+        progress(0, len(plan.batches))
     for i, batch in enumerate(plan.batches):
         out = inpaint_batch(
             model,

@@ -69,7 +69,7 @@ def _complete(scene, truth, partial, alpha, settings=SETTINGS):
         settings,
         progress=lambda done, total: seen.append((done, total)),
     )
-    assert seen == [(i + 1, len(plan.batches)) for i in range(len(plan.batches))]
+    assert seen == [(i, len(plan.batches)) for i in range(len(plan.batches) + 1)]  # 0 first
     return plan, result
 
 
