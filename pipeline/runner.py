@@ -176,12 +176,19 @@ class Runner:
         return NodeStatus(node, "will-run", self._reasons(node))
 
     def _last_seconds(self, per_instance: int = 3) -> None:
-        """`node.last_seconds` from the manifests of the last runs recorded in this DAG, for at
-        most `per_instance` nodes of each stage instance (the ETA's guess for an instance none of
-        whose runs has finished yet in this run; a few manifests, whatever the DAG's size)."""
+        """`node.last_seconds` from the manifests of the last runs recorded in this DAG (for an
+        instance with none here, in the store's other DAGs: a scratch DAG over a benchmark's
+        store), for at most `per_instance` nodes of each stage instance (the ETA's guess for an
+        instance none of whose runs has finished yet in this run; a few manifests, whatever the
+        DAG's size)."""
+        records = [self.state["nodes"]]
+        here = {node_id.split("@")[0] for node_id in self.state["nodes"]}
+        if any(name not in here for name in self.dag.instances):
+            records += [state.get("nodes", {}) for state in self.store.dag_states()
+                        if state.get("dag") != self.dag.name]
         asked: dict[str, int] = defaultdict(int)
         for node in self.plan.nodes:
-            prev = self.state["nodes"].get(node.id)
+            prev = next((r[node.id] for r in records if node.id in r), None)
             if prev is None or asked[node.instance.name] >= per_instance:
                 continue
             asked[node.instance.name] += 1

@@ -105,6 +105,19 @@ def test_the_runner_reads_the_last_seconds_of_a_few_runs_per_instance(env):
     assert env.ran(summary) == {"double@a", "double@b", "length@a", "length@b"}
 
 
+def test_a_new_dag_over_the_store_takes_the_last_seconds_of_the_other_dags(env):
+    env.run()
+    recorded = env.store.read_dag_state("t")["nodes"]
+    env.write(env.dag_path.read_text().replace("name: t", "name: scratch").replace(
+        "double: {}", "double: {params: {factor: 3}}"))
+    runner = env.runner()
+    assert runner.dag.name == "scratch" and not runner.state["nodes"]
+    runner._last_seconds()
+    for node in runner.plan.nodes:
+        manifest = env.store.read_manifest(recorded[node.id]["key"])
+        assert node.last_seconds == pytest.approx(manifest["timings"]["seconds"])
+
+
 def test_the_overall_eta_is_never_below_the_longest_running_run():
     from pipeline.display import _Eta
 
