@@ -52,14 +52,14 @@ class QuietDisplay:
 class _Eta:
     """ETA from the mean seconds of runs executed so far, per stage, over the pending ones; for a
     stage none of whose runs has finished yet, the mean of its runs' `last_seconds` (their last
-    runs in this DAG, from the store)."""
+    runs in this DAG, or in another of the store's, from the store; `Runner._last_seconds`)."""
 
     def __init__(self, nodes: list[Node], slots: int):
         self.pending: dict[str, int] = defaultdict(int)
         last: dict[str, list[float]] = defaultdict(list)
         for n in nodes:
             self.pending[n.instance.name] += 1
-            if getattr(n, "last_seconds", None) is not None:
+            if n.last_seconds is not None:
                 last[n.instance.name].append(n.last_seconds)
         self.seconds: dict[str, list[float]] = defaultdict(list)
         self.last = dict(last)

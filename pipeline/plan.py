@@ -54,7 +54,7 @@ class Node:
     error: str | None = None
     log: str = ""
     seconds: float = 0.0
-    last_seconds: float | None = None  # of its last run in this DAG (the ETA's first guess)
+    last_seconds: float | None = None  # of its last run in the store (the ETA's first guess)
 
     def __post_init__(self) -> None:
         self.id = f"{self.instance.name}@{self.mesh_id}"

@@ -188,8 +188,10 @@ class Runner:
                         if state.get("dag") != self.dag.name]
         asked: dict[str, int] = defaultdict(int)
         for node in self.plan.nodes:
+            if asked[node.instance.name] >= per_instance:
+                continue
             prev = next((r[node.id] for r in records if node.id in r), None)
-            if prev is None or asked[node.instance.name] >= per_instance:
+            if prev is None:
                 continue
             asked[node.instance.name] += 1
             manifest = self.store.read_manifest(prev["key"]) or {}

@@ -226,10 +226,7 @@ def brush_from_view(
             "view's face_weights.npy"
         )
     if faces is not None:
-        chosen = check_faces(faces, len(mesh.faces))
-        keep = np.zeros(len(weights), dtype=bool)
-        keep[chosen] = True
-        weights = np.where(keep, weights, 0.0)
+        weights, chosen = _only_faces(weights, faces)
         if weights.sum() <= 0:
             raise ValueError(
                 f"none of the {len(chosen)} selected faces is seen by the view (their face "
@@ -320,10 +317,9 @@ def brush_from_mesh(
     caster = RayCaster(mesh)
     has_uv_area = np.abs(mesh.uv_face_areas) > 0
     weights = np.where(has_uv_area, mesh.face_areas, 0.0)
+    chosen = None
     if faces is not None:
-        keep = np.zeros(len(weights), dtype=bool)
-        keep[check_faces(faces, len(mesh.faces))] = True
-        weights = np.where(keep, weights, 0.0)
+        weights, chosen = _only_faces(weights, faces)
     if not weights.sum() > 0:
         raise ValueError("the mesh has no face with UV area: it cannot carry a texture"
                          if faces is None else "none of the selected faces has UV area: "
@@ -343,8 +339,17 @@ def brush_from_mesh(
         None,
         material,
         min_known=0.0,
-        info={} if faces is None else {"faces": int(np.count_nonzero(weights))},
+        info={} if chosen is None else {"faces": len(chosen)},
     )
+
+
+def _only_faces(weights: np.ndarray, faces: Sequence[int] | np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The (F,) face weights zeroed outside `faces`, and the faces (`check_faces` against F)."""
+    chosen = check_faces(faces, len(weights))
+    keep = np.zeros(len(weights), dtype=bool)
+    keep[chosen] = True
+    return np.where(keep, weights, 0.0), chosen
 
 
 def view_reference(

@@ -659,8 +659,8 @@ class SessionManager:
     def _brush(self, session: Session, job: Job) -> dict[str, Any]:
         """A brush from the faces of a view (make_brush's source 'view' with `faces`), wired as
         the DAG's brush instance is, or from the faces of the current texture (source 'mesh'
-        with that texture folder: a published output, so undo and later fills leave the brush
-        as it was made)."""
+        with that texture copied into the session folder, so undo, later fills and gc leave
+        the brush as it was made)."""
         from pipeline.dag import load_dag
 
         request = job.request
@@ -705,7 +705,6 @@ class SessionManager:
             "texture": str(self.copy_texture(session, self.store.output_path(texture))),
             "faces": str(self.write_faces(session, job.request["faces"])),
         }
-        params.pop("min_known", None)  # a texture is known everywhere
         return self._make_brush(session, job, params,
                                 {"mesh": _wire_spec(session.base.mesh, "mesh")})
 

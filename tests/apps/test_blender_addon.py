@@ -107,6 +107,10 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
     assert tuple(record["filled"][1:]) == (48, 48)
     assert record["status"] == "fill done"
     assert state["cursor"] == 1 and {"reference", "retexture"} <= set(state["brushes"])
+    brushes = json.loads((store / "sessions" / record["session"] / "session.json").read_text())[
+        "brushes"]
+    assert brushes["reference"]["params"]["source"] == "view"
+    assert brushes["retexture"]["params"]["source"] == "mesh"  # From Texture: the texture's
     assert state["history"][-1]["brush"] == "reference"
     assert state["history"][-1]["faces"] == len(spec["fill_faces"])
     # the object sent: uploaded, opened as a session of its own, filled

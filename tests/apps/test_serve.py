@@ -554,6 +554,8 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
                        == "retexture")  # picked for the next fills once made
             made = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
             assert "retexture" in made["brushes"] and made["cursor"] == filled["cursor"]
+            saved = json.loads((store / "sessions" / sid / "session.json").read_text())
+            assert saved["brushes"]["retexture"]["params"]["source"] == "mesh"  # not the view's
             browser.find_element(By.ID, "undo").click()
             wait.until(lambda d: "undo done" in d.find_element(By.ID, "status").text)
             state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]

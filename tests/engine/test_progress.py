@@ -57,7 +57,7 @@ def _node(instance: str, mesh: str, seconds: float = 0.0):
     from types import SimpleNamespace
 
     return SimpleNamespace(instance=SimpleNamespace(name=instance), id=f"{instance}@{mesh}",
-                           state="ran", seconds=seconds)
+                           state="ran", seconds=seconds, last_seconds=None)
 
 
 def test_the_overall_eta_counts_running_stages_before_any_finished():
