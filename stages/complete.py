@@ -15,10 +15,15 @@ less detail). The model may come from another mesh (transfer: wire `model` to
 `{from: train.model, mesh: other}`). With `adapt_steps`, a copy of the model is first
 fine-tuned on the test view's own patches (test-time adaptation, `stages.apps.adapt`; on the
 benchmark 500 steps at 3e-4 gave +0.005 SSIM, -0.003 dB and +0.01 SWD for 2-3 minutes per mesh,
-so it is off by default). With `shrink`, the texels not known are moved toward the mean known
-colour by how well the surface predicts this mesh's colour, measured on the known texels by a
-spatial-block cross-validation of the `surface_knn` regression (`stages.apps.shrink`; 1 where
-colour follows curvature and occlusion, 0 where it does not).
+so it is off by default). Then the texels not known are moved toward the mean known colour by
+how well this mesh's colour can be predicted, measured on known texels held out
+(`stages.apps.shrink`). `shrink: model` (the default) runs one more completion pass with a third
+of the known region's spatial blocks hidden and fits its prediction of them to their colour:
+weight 1 where the completion predicts as well as it claims, less where it does not (on the
+benchmark 1 on the cylinder and the urchin, 0.67 on the fish, 0.85 on the torus: +0.014 dB,
++0.005 SSIM and +0.016 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
+4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
+(cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -87,9 +92,11 @@ class CompleteParams(Params):
     adapt_patches: int = Field(256, ge=1, description="patches of the test view the "
                                "adaptation trains on")
     adapt_lr: float = Field(1e-4, gt=0.0, description="AdamW learning rate of the adaptation")
-    shrink: bool = Field(False, description="move the texels not known toward the mean known "
-                         "colour by how well the surface predicts this mesh's colour, "
-                         "cross-validated on the known texels (stages.apps.shrink)")
+    shrink: Literal["none", "surface", "model"] = Field(
+        "model", description="move the texels not known toward the mean known colour by how "
+        "well this mesh's colour is predicted on known texels held out: by the surface_knn "
+        "regression (spatial-block cross-validation) or by one more completion pass with one "
+        "fold of the known region hidden (stages.apps.shrink)")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
 
 
@@ -131,7 +138,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
-    from stages.apps.shrink import shrink_toward_mean
+    from stages.apps.shrink import held_out_weight, shrink_toward_mean
     from stages.apps.sync import sampling_settings
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
@@ -163,6 +170,10 @@ def complete(ctx: Context[CompleteParams]) -> None:
     patch = p.patch_size or model.config.patch_size
     camera = read_camera(ctx.inputs["cameras"], view_id)
     reference = view_reference(mesh, caster, camera, texture, alpha)
+    if p.adapt_steps and p.shrink == "model":
+        raise ValueError("shrink 'model' measures the completion on known texels it hides, "
+                         "and adapt_steps trains on those texels first: set adapt_steps: 0 or "
+                         "shrink: surface")
     if p.adapt_steps:
         model = _adapt(ctx, model, objective, mesh, caster, partial, reference, patch)
     settings = CompletionSettings(
@@ -182,30 +193,52 @@ def complete(ctx: Context[CompleteParams]) -> None:
     # reference), a camera plan, the batches; the passes averaged per texel.
     describe = make_descriptor(p.vgg_weights, p.device)
     texels = texel_map(mesh, size)
+    surface = SurfaceData(mesh, texels.raster)
     prior = None
     if p.prior == "surface" and model.config.geometry_prior:
-        prior = surface_knn_fill(texture, alpha > 0, SurfaceData(mesh, texels.raster),
+        prior = surface_knn_fill(texture, alpha > 0, surface,
                                  rng=np.random.default_rng(ctx.seed)).astype(np.float32)
+
+    def completion(tex, alp, face_weights, ref, prior_, rng, seed, desc):
+        brush = brush_from_view(mesh, caster, tex, alp, face_weights, ref, rng, PatchSampling(
+            count=p.brush_patches, resolution=patch, distance=p.camera_distance))
+        plan = plan_completion(mesh, caster, texels, alp, rng, settings)
+        ctx.log.info("%s: %d cameras, %d batches (%d targets), %d chosen below the overlap",
+                     desc, len(plan.cameras.cameras), len(plan.batches),
+                     sum(len(b) for b in plan.batches), plan.relaxed)
+        return plan, complete_texture(
+            plan, mesh, caster, tex, reference_pool(brush, "albedo", describe, prior_), model,
+            objective, torch.Generator().manual_seed(seed), settings, p.device,
+            batch_progress(lambda n: ctx.progress(n, f"{desc}: batches")))
+
     results, batches, relaxed = [], 0, 0
     for i in range(p.passes):
-        brush = brush_from_view(mesh, caster, texture, alpha, partial.face_weights, reference,
-                                ctx.rng, PatchSampling(count=p.brush_patches, resolution=patch,
-                                                       distance=p.camera_distance))
-        plan = plan_completion(mesh, caster, texels, alpha, ctx.rng, settings)
-        ctx.log.info("pass %d/%d: %d cameras, %d batches (%d targets), %d chosen below the "
-                     "overlap", i + 1, p.passes, len(plan.cameras.cameras), len(plan.batches),
-                     sum(len(b) for b in plan.batches), plan.relaxed)
-        desc = f"completion pass {i + 1}/{p.passes}: batches"
-        results.append(complete_texture(
-            plan, mesh, caster, texture, reference_pool(brush, "albedo", describe, prior), model,
-            objective, torch.Generator().manual_seed(ctx.seed + i), settings, p.device,
-            batch_progress(lambda n, desc=desc: ctx.progress(n, desc))))
+        plan, done = completion(texture, alpha, partial.face_weights, reference, prior, ctx.rng,
+                                ctx.seed + i, f"completion pass {i + 1}/{p.passes}")
+        results.append(done)
         batches, relaxed = batches + len(plan.batches), relaxed + plan.relaxed
     result = average_completions(results, texels.mapped)
     ctx.log.info("coverage %s; seconds %s", result.coverage, result.seconds)
     weight = None
-    if p.shrink:
-        weight = _shrink_weight(ctx, mesh, texels.raster, texture, alpha)
+    if p.shrink == "surface":
+        weight = _shrink_weight(ctx, surface, texture, alpha)
+    elif p.shrink == "model":
+        def held_out(tex, known):  # one pass from the kept texels, as the passes above run
+            alp = known.astype(np.float32)
+            faces = np.unique(texels.raster.face_id[(alpha > 0) & ~known])
+            weights = partial.face_weights.copy()
+            weights[faces[faces >= 0]] = 0.0
+            prior_ = None if prior is None else surface_knn_fill(
+                tex, known, surface, rng=np.random.default_rng(ctx.seed)).astype(np.float32)
+            return completion(tex, alp, weights, view_reference(mesh, caster, camera, tex, alp),
+                              prior_, np.random.default_rng([ctx.seed, 4]), ctx.seed + p.passes,
+                              "held-out pass")[1].texture
+
+        weight, hidden = held_out_weight(texture, alpha > 0, surface, held_out,
+                                         rng=np.random.default_rng([ctx.seed, 3]))
+        ctx.log.info("shrink toward the mean known colour: weight %.3f from %d held-out "
+                     "texels", weight, hidden.sum())
+    if weight is not None:
         result = result._replace(
             texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
 
@@ -223,19 +256,18 @@ def complete(ctx: Context[CompleteParams]) -> None:
     save_png(ctx.outputs["preview"], preview)
 
 
-def _shrink_weight(ctx, mesh, raster, texture, alpha) -> float:
+def _shrink_weight(ctx, surface, texture, alpha) -> float:
     """`stages.apps.shrink.predictability` of the partial texture, from an rng of its own."""
     import numpy as np
 
     from stages.apps.shrink import predictability
-    from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import texel_features
     from stages.views.features import surface_features
 
     rng = np.random.default_rng([ctx.seed, 2])
-    surface = SurfaceData(mesh, raster)
     weight = predictability(texture, alpha > 0, surface,
-                            texel_features(surface, surface_features(mesh, rng)), rng=rng)
+                            texel_features(surface, surface_features(surface.mesh, rng)),
+                            rng=rng)
     ctx.log.info("shrink toward the mean known colour: weight %.3f", weight)
     return weight
 

@@ -104,9 +104,6 @@ def held_out_prior(
     """
     texture, known = check_inputs(texture, known, surface)
     _check_k(k)
-    if block <= 0 or folds < 2:
-        raise ValueError(f"held_out_prior needs block > 0 and folds >= 2, got block={block}, "
-                         f"folds={folds}")
     if where is not None and (np.shape(where) != known.shape or np.asarray(where).dtype != bool):
         raise ValueError(f"where must be a (T, T) = {known.shape} bool mask of the texels "
                          f"wanted, got {np.asarray(where).dtype} {np.shape(where)}")
@@ -122,9 +119,7 @@ def held_out_prior(
         wanted |= mapped
     else:
         wanted[nearest[0][where], nearest[1][where]] = True
-    cells = np.floor(interpolate(surface.raster, surface.mesh.vertices)[source] / block)
-    _, cell = np.unique(cells.astype(np.int64), axis=0, return_inverse=True)
-    fold = (rng.permutation(cell.max() + 1) % folds)[cell.reshape(-1)]
+    fold = spatial_folds(source, surface, rng, block=block, folds=folds)
     rows, cols = np.nonzero(source)
     predict = wanted[rows, cols]
     for f in np.unique(fold):
@@ -141,6 +136,20 @@ def held_out_prior(
     if target.any():
         out[target] = _knn_mean(features, texture, source, features[target], k)
     return np.where(mapped[..., None], out, out[nearest[0], nearest[1]])
+
+
+def spatial_folds(source: np.ndarray, surface: SurfaceData, rng: np.random.Generator, *,
+                  block: float, folds: int) -> np.ndarray:
+    """(n,) int fold in [0, folds) of each texel of the (T, T) bool `source`, in row-major order:
+    the mesh's space cut into cubes of side `block` (unit-cube units), the cubes dealt into the
+    folds at random (a spatial-block cross-validation: a fold's texels are not beside the
+    others')."""
+    if block <= 0 or folds < 2:
+        raise ValueError(f"spatial folds need block > 0 and folds >= 2, got block={block}, "
+                         f"folds={folds}")
+    cells = np.floor(interpolate(surface.raster, surface.mesh.vertices)[source] / block)
+    _, cell = np.unique(cells.astype(np.int64), axis=0, return_inverse=True)
+    return (rng.permutation(cell.max() + 1) % folds)[cell.reshape(-1)]
 
 
 def _check_k(k: int) -> None:

@@ -23,6 +23,9 @@ from tests.runstage import run_stage
 
 SIZE = 64  # texture side
 FAST = {"steps": 4, "sync_steps": 2, "renoise_steps": 3}
+# The tiny models predict no better than the mean colour, so the default shrinkage (`model`)
+# would make every completion that mean: the tests of the passes and priors turn it off.
+PLAIN = {**FAST, "shrink": "none"}
 
 
 def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> dict[str, Path]:
@@ -41,7 +44,7 @@ def upstream(tmp_path_factory):
 def completed(upstream, tiny_model_folder, tmp_path_factory):
     inputs, _ = upstream
     tmp = tmp_path_factory.mktemp("complete")
-    params = CompleteParams(brush_patches=16, **FAST)
+    params = CompleteParams(brush_patches=16, **PLAIN)
     return _run(complete, params, {**inputs, "model": tiny_model_folder}, tmp, "complete")
 
 
@@ -66,7 +69,7 @@ def test_complete_writes_a_full_texture_and_a_preview(completed, upstream):
 def test_complete_passes_average_only_what_the_model_made(completed, upstream,
                                                           tiny_model_folder, tmp_path):
     inputs, _ = upstream
-    params = CompleteParams(brush_patches=16, passes=1, **FAST)
+    params = CompleteParams(brush_patches=16, passes=1, **PLAIN)
     one = read_texture_folder(_run(complete, params, {**inputs, "model": tiny_model_folder},
                                    tmp_path, "one")["texture"])
     four = read_texture_folder(completed["texture"])
@@ -82,7 +85,7 @@ def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
     inputs, _ = upstream
     done = {}
     for prior in ("surface", "geometry"):
-        params = CompleteParams(brush_patches=16, passes=1, prior=prior, **FAST)
+        params = CompleteParams(brush_patches=16, passes=1, prior=prior, **PLAIN)
         done[prior] = read_texture_folder(_run(
             complete, params, {**inputs, "model": tiny_prior_model_folder}, tmp_path,
             prior)["texture"])
@@ -94,28 +97,39 @@ def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
     assert np.abs(a - b)[~known & (done["surface"].alpha > 0)].mean() > 1e-3  # the prior counts
 
 
+@pytest.mark.parametrize("shrink", ["surface", "model"])
 def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight(
-        upstream, tiny_model_folder, tmp_path):
+        upstream, tiny_model_folder, tmp_path, shrink):
     inputs, mesh = upstream
     done = {}
-    for shrink in (False, True):
-        params = CompleteParams(brush_patches=16, passes=1, shrink=shrink, **FAST)
-        done[shrink] = read_texture_folder(_run(
+    for mode in ("none", shrink):
+        params = CompleteParams(brush_patches=16, passes=1, shrink=mode, **FAST)
+        done[mode] = read_texture_folder(_run(
             complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
-            f"shrink{shrink}")["texture"])
-    weight = done[True].coverage["shrink_weight"]
-    # below 1 (0 here: the scene's texture does not follow curvature), so the check bites
-    assert done[False].coverage["shrink_weight"] is None and 0.0 <= weight < 1.0, weight
+            f"shrink_{mode}")["texture"])
+    weight = done[shrink].coverage["shrink_weight"]
+    # below 1 (the scene's texture does not follow curvature, and the tiny model predicts it
+    # no better than the mean), so the check bites
+    assert done["none"].coverage["shrink_weight"] is None and 0.0 <= weight < 1.0, weight
     from stages.apps.coverage import texel_map
 
     mapped = texel_map(mesh, SIZE).mapped
     known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
                        srgb=False)[..., 0] > 0.5
-    plain, shrunk = done[False].albedo, done[True].albedo
+    plain, shrunk = done["none"].albedo, done[shrink].albedo
     assert np.abs(plain - shrunk)[known].max() < 1e-4  # 16-bit PNG rounding
     mean = plain[known & mapped].mean(axis=0)
     new = ~known & mapped
+    # the passes' draws are those of the run without shrinkage: only the weight differs
     np.testing.assert_allclose(shrunk[new], mean + weight * (plain[new] - mean), atol=2e-4)
+
+
+def test_complete_refuses_a_held_out_shrink_after_adaptation(upstream, tiny_model_folder,
+                                                             tmp_path):
+    inputs, _ = upstream
+    params = CompleteParams(brush_patches=16, passes=1, shrink="model", adapt_steps=2, **FAST)
+    with pytest.raises(ValueError, match="adapt_steps trains on those texels"):
+        _run(complete, params, {**inputs, "model": tiny_model_folder}, tmp_path, "adapted")
 
 
 def test_complete_at_another_texture_size(upstream, tiny_model_folder, tmp_path):

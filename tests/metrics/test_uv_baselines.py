@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from stages import evaluate
-from stages.apps.shrink import predictability, shrink_toward_mean
+from stages.apps.shrink import held_out_weight, predictability, shrink_toward_mean
 from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
 from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
@@ -407,6 +407,37 @@ def test_predictability_is_near_one_where_colour_follows_the_surface_and_low_whe
     with pytest.raises(ValueError, match="knows none"):
         predictability(bumps.partial, np.zeros_like(bumps.known), bumps.surface, features,
                        rng=np.random.default_rng(1))
+
+
+def test_held_out_weight_hides_one_fold_and_fits_the_completion_of_it(bumps):
+    truth, known, surface = bumps.truth.astype(np.float32), bumps.known, bumps.surface
+    seen = {}
+
+    def completion(scale):
+        def complete(texture, kept):
+            seen["kept"] = kept
+            assert not texture[known & ~kept].any()  # the hidden texels' colour is not shown
+            mean = texture[kept].mean(axis=0, dtype=np.float64)
+            return (mean + scale * (truth - mean)).astype(np.float32)
+        return complete
+
+    def weight(complete):
+        return held_out_weight(truth, known, surface, complete, rng=np.random.default_rng(1))
+
+    w, hidden = weight(completion(2.0))
+    assert not (hidden & ~known).any() and np.array_equal(seen["kept"], known & ~hidden)
+    assert 0.2 < hidden.sum() / known.sum() < 0.5, hidden.sum() / known.sum()  # 1 of 3 folds
+    assert w == pytest.approx(0.5, abs=1e-6)  # twice the deviation: halve it
+    assert weight(completion(1.0))[0] == pytest.approx(1.0)  # the truth: keep it
+    assert weight(completion(0.0))[0] == 0.0  # the kept mean: nothing to scale
+    regression, _ = weight(lambda texture, kept: surface_knn_fill(
+        np.where(kept[..., None], texture, np.nan), kept, surface, rng=np.random.default_rng(0)))
+    assert regression > 0.85  # the colour follows convexity and the regression sees it
+    position = interpolate(surface.raster, surface.mesh.vertices)
+    corner = known & (position > 0.0).all(axis=-1)  # in one cube of side 4: one fold
+    w, hidden = held_out_weight(truth, corner, surface, completion(2.0),
+                                rng=np.random.default_rng(1), block=4.0)
+    assert w == 1.0 and not hidden.any()  # nothing to hold out: no shrinkage
 
 
 def test_shrink_toward_mean_keeps_known_texels_and_scales_the_rest(bumps):
