@@ -18,7 +18,8 @@ benchmark 500 steps at 3e-4 gave +0.005 SSIM, -0.003 dB and +0.01 SWD for 2-3 mi
 so it is off by default). Then the texels not known are moved toward the mean known colour by
 how well this mesh's colour can be predicted, measured on known texels held out
 (`stages.apps.shrink`). `shrink: model` (the default) runs one more completion pass with a third
-of the known region's spatial blocks hidden and fits its prediction of them to their colour:
+of the known region's spatial blocks hidden, its cameras only where they reach the hidden
+texels, and fits its prediction of them to their colour:
 weight 1 where the completion predicts as well as it claims, less where it does not (on the
 benchmark 1 on the cylinder and the urchin, 0.67 on the fish, 0.85 on the torus: +0.014 dB,
 +0.005 SSIM and +0.016 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
@@ -199,10 +200,10 @@ def complete(ctx: Context[CompleteParams]) -> None:
         prior = surface_knn_fill(texture, alpha > 0, surface,
                                  rng=np.random.default_rng(ctx.seed)).astype(np.float32)
 
-    def completion(tex, alp, face_weights, ref, prior_, rng, seed, desc):
+    def completion(tex, alp, face_weights, ref, prior_, rng, seed, desc, wanted=None):
         brush = brush_from_view(mesh, caster, tex, alp, face_weights, ref, rng, PatchSampling(
             count=p.brush_patches, resolution=patch, distance=p.camera_distance))
-        plan = plan_completion(mesh, caster, texels, alp, rng, settings)
+        plan = plan_completion(mesh, caster, texels, alp, rng, settings, wanted)
         ctx.log.info("%s: %d cameras, %d batches (%d targets), %d chosen below the overlap",
                      desc, len(plan.cameras.cameras), len(plan.batches),
                      sum(len(b) for b in plan.batches), plan.relaxed)
@@ -223,16 +224,16 @@ def complete(ctx: Context[CompleteParams]) -> None:
     if p.shrink == "surface":
         weight = _shrink_weight(ctx, surface, texture, alpha)
     elif p.shrink == "model":
-        def held_out(tex, known):  # one pass from the kept texels, as the passes above run
-            alp = known.astype(np.float32)
-            faces = np.unique(texels.raster.face_id[(alpha > 0) & ~known])
+        def held_out(tex, known):  # a pass from the kept texels that completes the hidden ones
+            alp, hidden = known.astype(np.float32), (alpha > 0) & ~known
+            faces = np.unique(texels.raster.face_id[hidden])
             weights = partial.face_weights.copy()
             weights[faces[faces >= 0]] = 0.0
             prior_ = None if prior is None else surface_knn_fill(
                 tex, known, surface, rng=np.random.default_rng(ctx.seed)).astype(np.float32)
             return completion(tex, alp, weights, view_reference(mesh, caster, camera, tex, alp),
                               prior_, np.random.default_rng([ctx.seed, 4]), ctx.seed + p.passes,
-                              "held-out pass")[1].texture
+                              "held-out pass", hidden)[1].texture
 
         weight, hidden = held_out_weight(texture, alpha > 0, surface, held_out,
                                          rng=np.random.default_rng([ctx.seed, 3]))

@@ -155,17 +155,22 @@ def plan_completion(
     known: np.ndarray,
     rng: np.random.Generator,
     settings: CompletionSettings,
+    wanted: np.ndarray | None = None,
 ) -> CompletionPlan:
     """Cameras and batches of a completion (step 1 of the module docstring).
 
     texels : `texel_map(mesh, T)`
     known  : (T, T) float or bool, texels of the partial texture (alpha > 0)
     rng    : randomness of the camera placement
+    wanted : optional (T, T) bool, the texels to complete (default: every mapped texel not
+             known); the batches stop when these are done, and write every empty texel their
+             cameras reach
     """
     t = texels.size
     known_flat = _mask(known, t, "known").reshape(-1)
     mapped = texels.mapped.reshape(-1)
-    wanted = mapped & ~known_flat
+    region = mapped if wanted is None else mapped & _mask(wanted, t, "wanted").reshape(-1)
+    wanted = region & ~known_flat
     texel_face = texels.raster.face_id.reshape(-1)
     cams = camera_set(mesh, caster, texels, candidate_cameras(mesh, rng, settings.cameras))
     missed = unseen_faces(cams.visibility, np.unique(texels.faces))

@@ -114,6 +114,32 @@ def test_completion_at_another_resolution(ball):
     assert np.array_equal(same[0], ball.view.texture) and np.array_equal(same[1], ball.view.alpha)
 
 
+def test_a_plan_of_some_texels_reaches_them_in_fewer_batches(ball):
+    from scipy import ndimage
+
+    s = ball
+    known = s.view.alpha > 0
+    wanted = ndimage.binary_dilation(known, iterations=3) & ~known & s.texels.mapped
+    full, part = (plan_completion(s.mesh, s.caster, s.texels, s.view.alpha,
+                                  np.random.default_rng(0), SETTINGS, region)
+                  for region in (None, wanted))
+
+    def reached(plan):
+        out = np.zeros(s.texels.size ** 2, dtype=bool)
+        for c in (c for batch in plan.batches for c in batch):
+            out[plan.cameras.projections[c].texels] = True
+        return out.reshape(wanted.shape)
+
+    # as much of them as the full plan reaches (a few texels no local camera sees: hole fill)
+    assert wanted.sum() > 50 and reached(part)[wanted].mean() > 0.99
+    assert reached(part)[wanted].mean() >= reached(full)[wanted].mean() - 0.005
+    assert not reached(part)[~wanted & ~known].all()  # it stops when the wanted are done
+    assert len(part.batches) < len(full.batches), (len(part.batches), len(full.batches))
+    with pytest.raises(ValueError, match="wanted must be"):
+        plan_completion(s.mesh, s.caster, s.texels, s.view.alpha, np.random.default_rng(0),
+                        SETTINGS, wanted[:-1])
+
+
 def test_seal_dilates_seams_then_fills_holes_from_the_nearest_texel():
     t = 16
     texture = np.zeros((t, t, 3), np.float32)
