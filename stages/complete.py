@@ -21,8 +21,8 @@ how well this mesh's colour can be predicted, measured on known texels held out
 of the known region's spatial blocks hidden, its cameras only where they reach the hidden
 texels, and fits its prediction of them to their colour:
 weight 1 where the completion predicts as well as it claims, less where it does not (on the
-benchmark 1 on the cylinder and the urchin, 0.67 on the fish, 0.85 on the torus: +0.014 dB,
-+0.005 SSIM and +0.016 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
+benchmark 1 on the cylinder and the urchin, 0.65 on the fish, 0.83 on the torus: +0.015 dB,
++0.006 SSIM and +0.020 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
 4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
 (cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
 
