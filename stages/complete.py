@@ -19,12 +19,14 @@ so it is off by default). Then the texels not known are moved toward the mean kn
 how well this mesh's colour can be predicted, measured on known texels held out
 (`stages.apps.shrink`). `shrink: model` (the default) runs one more completion pass with a third
 of the known region's spatial blocks hidden, its cameras only where they reach the hidden
-texels, and fits its prediction of them to their colour:
-weight 1 where the completion predicts as well as it claims, less where it does not (on the
+texels, and fits its prediction of them to their colour: weight 1 where the completion
+predicts as well as it claims, less where it does not (on the
 benchmark 1 on the cylinder and the urchin, 0.65 on the fish, 0.83 on the torus: +0.015 dB,
 +0.006 SSIM and +0.020 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
 4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
 (cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
+Where too little of the view is left for the held-out pass to sample a brush, nothing is
+shrunk and coverage.json says why (`shrink_skipped`).
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -220,7 +222,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
         batches, relaxed = batches + len(plan.batches), relaxed + plan.relaxed
     result = average_completions(results, texels.mapped)
     ctx.log.info("coverage %s; seconds %s", result.coverage, result.seconds)
-    weight = None
+    weight, skipped = None, None
     if p.shrink == "surface":
         weight = _shrink_weight(ctx, surface, texture, alpha)
     elif p.shrink == "model":
@@ -231,14 +233,23 @@ def complete(ctx: Context[CompleteParams]) -> None:
             weights[faces[faces >= 0]] = 0.0
             prior_ = None if prior is None else surface_knn_fill(
                 tex, known, surface, rng=np.random.default_rng(ctx.seed)).astype(np.float32)
-            return completion(tex, alp, weights, view_reference(mesh, caster, camera, tex, alp),
-                              prior_, np.random.default_rng([ctx.seed, 4]), ctx.seed + p.passes,
-                              "held-out pass", hidden)[1].texture
+            try:
+                return completion(tex, alp, weights,
+                                  view_reference(mesh, caster, camera, tex, alp), prior_,
+                                  np.random.default_rng([ctx.seed, 4]), ctx.seed + p.passes,
+                                  "held-out pass", hidden)[1].texture
+            except ValueError as error:  # too little left to sample a brush from
+                raise _HeldOutFailed(str(error)) from error
 
-        weight, hidden = held_out_weight(texture, alpha > 0, surface, held_out,
-                                         rng=np.random.default_rng([ctx.seed, 3]))
-        ctx.log.info("shrink toward the mean known colour: weight %.3f from %d held-out "
-                     "texels", weight, hidden.sum())
+        try:
+            weight, hidden = held_out_weight(texture, alpha > 0, surface, held_out,
+                                             rng=np.random.default_rng([ctx.seed, 3]))
+            ctx.log.info("shrink toward the mean known colour: weight %.3f from %d held-out "
+                         "texels", weight, hidden.sum())
+        except _HeldOutFailed as error:
+            skipped = f"the held-out pass could not run, so nothing was shrunk: {error}"
+            ctx.log.warning("shrink 'model': %s (shrink: surface measures the weight without "
+                            "a pass)", skipped)
     if weight is not None:
         result = result._replace(
             texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
@@ -247,7 +258,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
                 "prior": "none" if not model.config.geometry_prior else p.prior,
-                "shrink_weight": weight}
+                "shrink_weight": weight, "shrink_skipped": skipped}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )
@@ -255,6 +266,10 @@ def complete(ctx: Context[CompleteParams]) -> None:
         mesh, caster, texture, result.texture, result.source, np.random.default_rng(ctx.seed)
     )
     save_png(ctx.outputs["preview"], preview)
+
+
+class _HeldOutFailed(Exception):
+    """The held-out pass of `shrink: model` found too little of the kept region to run."""
 
 
 def _shrink_weight(ctx, surface, texture, alpha) -> float:

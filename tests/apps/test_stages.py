@@ -124,6 +124,28 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
     np.testing.assert_allclose(shrunk[new], mean + weight * (plain[new] - mean), atol=2e-4)
 
 
+def test_complete_skips_the_shrink_and_says_why_when_the_held_out_pass_cannot_run(
+        upstream, tiny_model_folder, tmp_path, monkeypatch):
+    import stages.apps.brush as brush
+
+    inputs, _ = upstream
+    calls, real = [], brush.brush_from_view
+
+    def brush_from_view(*args, **kwargs):  # the pass's brush, then the held-out pass's fails
+        calls.append(1)
+        if len(calls) > 1:
+            raise ValueError("no sampled patch is 50% covered and known enough")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(brush, "brush_from_view", brush_from_view)
+    params = CompleteParams(brush_patches=16, passes=1, shrink="model", **FAST)
+    done = read_texture_folder(_run(complete, params, {**inputs, "model": tiny_model_folder},
+                                    tmp_path, "skipped")["texture"])
+    assert len(calls) == 2 and done.coverage["shrink_weight"] is None
+    assert "held-out pass could not run" in done.coverage["shrink_skipped"]
+    assert "no sampled patch" in done.coverage["shrink_skipped"]
+
+
 def test_complete_refuses_a_held_out_shrink_after_adaptation(upstream, tiny_model_folder,
                                                              tmp_path):
     inputs, _ = upstream
