@@ -132,7 +132,7 @@ def test_complete_skips_the_shrink_and_says_why_when_the_held_out_pass_cannot_ru
     calls, real = [], brush.brush_from_view
 
     def brush_from_view(*args, **kwargs):  # the pass's brush, then the held-out pass's fails
-        calls.append(1)
+        calls.append([np.array(a) for a in args[2:6]])  # texture, alpha, face weights, reference
         if len(calls) > 1:
             raise ValueError("no sampled patch is 50% covered and known enough")
         return real(*args, **kwargs)
@@ -142,6 +142,12 @@ def test_complete_skips_the_shrink_and_says_why_when_the_held_out_pass_cannot_ru
     done = read_texture_folder(_run(complete, params, {**inputs, "model": tiny_model_folder},
                                     tmp_path, "skipped")["texture"])
     assert len(calls) == 2 and done.coverage["shrink_weight"] is None
+    # The held-out pass is shown neither the hidden texels, nor their faces, nor their pixels.
+    (_, alpha, weights, reference), (texture2, alpha2, weights2, reference2) = calls
+    hidden = (alpha > 0) & (alpha2 == 0)
+    assert hidden.any() and not (alpha2 > alpha).any() and not texture2[hidden].any()
+    assert (weights2 <= weights).all() and weights2.sum() < weights.sum()
+    assert np.abs(reference - reference2).max() > 0 and (reference2 <= reference + 1e-6).all()
     assert "held-out pass could not run" in done.coverage["shrink_skipped"]
     assert "no sampled patch" in done.coverage["shrink_skipped"]
 
