@@ -58,8 +58,10 @@ def main() -> None:
                           env={**os.environ, "PYTHONPATH": str(REPO)})
     seconds = time.perf_counter() - start
     views = Path(args.store) / "views" / name
-    per_mesh = {p.parts[-3]: json.loads(p.read_text())["methods"]
-                for p in sorted(views.glob("*/evaluate/metrics.json"))}
+    results = {p.parts[-3]: json.loads(p.read_text())
+               for p in sorted(views.glob("*/evaluate/metrics.json"))}
+    per_mesh = {mesh: r["methods"] for mesh, r in results.items()}
+    truth = {mesh: r.get("truth_swd") for mesh, r in results.items()}
     if not per_mesh:
         raise SystemExit("no evaluate results: see the run's failures above")
     print(f"\n{name} run: {seconds:.0f} s (exit {proc.returncode}), meshes: "
@@ -70,6 +72,7 @@ def main() -> None:
             if method in methods:
                 values = "".join(f"{_fmt(methods[method].get(k)):>14}" for k in KEYS)
                 print(f"{mesh:<10} {method:<27}{values}")
+        print(f"{mesh:<10} {'ground truth':<27}{_fmt(truth[mesh]):>14}")
     figure = _opposite_sides(views, Path(args.figure) if args.figure else None)
     print(f"\nopposite-side renders of every mesh: {figure}\n")
     summary = {}
@@ -80,14 +83,17 @@ def main() -> None:
             summary[method]["meshes"] = len(rows)
             print(f"{'mean':<10} {method:<27}" + "".join(
                 f"{_fmt(summary[method][k]):>14}" for k in KEYS))
+    print(f"{'mean':<10} {'ground truth':<27}{_fmt(_mean(truth.values())):>14}")
     print()
-    for line in verdict(per_mesh, summary):
+    for line in verdict(per_mesh, summary, truth):
         print(line)
     print(json.dumps({m: {k: s[k] for k in (*CLAIM, "meshes")} for m, s in summary.items()}))
 
 
-def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
-    """The claim, checked: lines saying which targets hold and by how much."""
+def verdict(per_mesh: dict[str, dict], summary: dict[str, dict],
+            truth: dict[str, float | None] | None = None) -> list[str]:
+    """The claim, checked: lines saying which targets hold and by how much; `truth` (mesh ->
+    the ground truth's own swd, evaluate's truth_swd) adds what a perfect completion scores."""
     lines = []
     baselines = [m for m in summary if m not in ("gloss", *ABLATIONS)]
     for key in CLAIM:
@@ -97,6 +103,11 @@ def verdict(per_mesh: dict[str, dict], summary: dict[str, dict]) -> list[str]:
         won = sign * (ours - theirs) > 0
         lines.append(f"{key}: gloss {ours:.4f} vs best baseline {best} {theirs:.4f}: "
                      f"{'gloss best' if won else 'gloss not best'} ({ours - theirs:+.4f})")
+        perfect = _mean((truth or {}).values())
+        if key == "swd" and perfect is not None:
+            below = [f"{m} {summary[m][key]:.4f}" for m in summary if summary[m][key] < perfect]
+            lines.append(f"swd of the ground truth itself: {perfect:.4f} (mean); below it: "
+                         f"{', '.join(below) or 'none'}")
     best = max(baselines, key=lambda m: summary[m]["psnr_unseen"])
     margin = summary["gloss"]["psnr_unseen"] - summary[best]["psnr_unseen"]
     lines.append(f"psnr_unseen margin over the best baseline ({best}): {margin:+.2f} dB "

@@ -26,7 +26,11 @@ benchmark 1 on the cylinder and the urchin, 0.65 on the fish, 0.83 on the torus:
 4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
 (cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
 Where too little of the view is left for the held-out pass to sample a brush, nothing is
-shrunk and coverage.json says why (`shrink_skipped`).
+shrunk and coverage.json says why (`shrink_skipped`). Last, `detail: geometry_nn` (the
+default) puts back the fine detail the averaging takes out, from a geometry_nn copy of the known
+texture, scaled to the known texels' detail energy (`stages.apps.detail`; coverage.json's
+`detail_gain`; on the benchmark -0.07 dB, -0.015 SSIM and -0.078 SWD on the means, every
+mesh's SWD against the truth lower); `detail: none` keeps the averaged completion.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -100,6 +104,12 @@ class CompleteParams(Params):
         "well this mesh's colour is predicted on known texels held out: by the surface_knn "
         "regression (spatial-block cross-validation) or by one more completion pass with one "
         "fold of the known region hidden (stages.apps.shrink)")
+    detail: Literal["none", "geometry_nn"] = Field(
+        "geometry_nn", description="add the fine detail of a geometry_nn copy to the texels not "
+        "known, scaled to the known texels' detail energy (stages.apps.detail), or keep the "
+        "averaged completion's")
+    detail_sigma: float = Field(2.0, gt=0.0, description="texels: the detail is what a "
+                                "Gaussian of this std removes")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
 
 
@@ -138,11 +148,13 @@ def complete(ctx: Context[CompleteParams]) -> None:
         resample_partial,
     )
     from stages.apps.coverage import CameraSettings, texel_map
+    from stages.apps.detail import transfer_detail
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
     from stages.apps.shrink import held_out_weight, shrink_toward_mean
     from stages.apps.sync import sampling_settings
+    from stages.baselines.geometry_nn import geometry_nn_fill
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
     from stages.figures import save_png
@@ -253,12 +265,20 @@ def complete(ctx: Context[CompleteParams]) -> None:
     if weight is not None:
         result = result._replace(
             texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
+    gain = None
+    if p.detail == "geometry_nn":
+        donor = geometry_nn_fill(texture, alpha > 0, surface, caster=caster,
+                                 rng=np.random.default_rng([ctx.seed, 5]))
+        detailed, gain = transfer_detail(result.texture, donor, texture, alpha > 0,
+                                         texels.mapped, sigma=p.detail_sigma)
+        result = result._replace(texture=detailed)
+        ctx.log.info("detail from geometry_nn: gain %.3f", gain)
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
                 "prior": "none" if not model.config.geometry_prior else p.prior,
-                "shrink_weight": weight, "shrink_skipped": skipped}
+                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gain": gain}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

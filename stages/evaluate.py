@@ -7,7 +7,8 @@ computed here: UV-space OpenCV Telea, FSR_FAST and nearest known texel, the mean
 geometry_nn (each unseen patch copies the known patch of nearest local geometry; its cameras are
 seeded from the run's seed) and surface_knn (each unseen texel takes the mean colour of the
 known texels of nearest curvature and occlusion). Metrics (stages/metrics/protocol.py):
-patch-distribution distance over unseen regions (swd; swd_gt against ground truth), SSIM/PSNR
+patch-distribution distance over unseen regions (swd; swd_gt against ground truth;
+truth_swd, the ground truth's own swd: what a perfect completion scores), SSIM/PSNR
 over unseen texels and from the side opposite the test view, and the error on the known region;
 LPIPS, FID, CMMD and DreamSim when their ONNX networks are given. Output: metrics.json and an
 HTML report that opens with a one-line verdict (on how many metrics gloss is best, and which
@@ -115,6 +116,7 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
         metrics[name].update(_networks(p, renders[name], ref))
         progress.advance()
     result = {"view": view, "ground_truth": truth_source, "texture_size": size,
+              "truth_swd": protocol.truth_swd(ref, np.random.default_rng(ctx.seed)),
               "unseen_cameras": len(cams.unseen), "known_cameras": len(cams.known),
               "known_fraction": float(known[mapped].mean()), "completion": coverage,
               "methods": metrics}
@@ -171,6 +173,8 @@ def _finite(value):
 
 def _report(folder, result, textures, renders, ref, mesh, views, view, partial, alpha, truth,
             frames, opposite):
+    import math
+
     import numpy as np
 
     from stages.figures import HtmlReport, bar_chart, contact_sheet, save_gif, save_mp4
@@ -186,6 +190,10 @@ def _report(folder, result, textures, renders, ref, mesh, views, view, partial, 
            f"{result['unseen_cameras']} over unseen faces, {result['known_cameras']} over known "
            "faces. In the table the best of each column is in bold; an arrow says whether "
            "higher or lower is better.")
+    if math.isfinite(result["truth_swd"]):
+        r.text(f"The ground truth itself scores swd {result['truth_swd']:.4f}: what a perfect "
+               "completion would score. A method below it copies the known region's patches "
+               "more closely than the true texture of the unseen region resembles them.")
     r.heading("Reference view")
     lit = read_image(views / view / "image.png")[..., :3]
     r.image(contact_sheet([lit, partial, alpha > 0.5], ["test view", "partial texture",

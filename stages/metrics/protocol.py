@@ -8,6 +8,10 @@ C, with ground truth G when it is known:
 - swd_gt         : the same between C and G at the unseen cameras (when G is known);
 - ssim_unseen, psnr_unseen : texture space, C vs G over mapped texels not in A;
 - ssim_opposite, psnr_opposite : renders of C and G from the camera opposite the test view;
+- truth_swd      : the ground truth's own swd (G rendered at the unseen cameras against the same
+                   reference patches): what a perfect completion scores. The unseen region's true
+                   texture need not look like the known region's, so a method can score below it;
+                   that one copies known patches more closely than the truth resembles them;
 - known_error    : mean absolute error between renders of C and P at cameras on the known
                    region, over known pixels (the LPIPS analogue: a method must not damage what
                    was given).
@@ -129,6 +133,15 @@ def method_renders(mesh: Mesh, caster: RayCaster, cams: EvalCameras,
                                 None if known is None else known[name],
                                 render_material(opposite, texture).albedo)
             for name, texture in textures.items()}
+
+
+def truth_swd(ref: Reference, rng: np.random.Generator) -> float:
+    """The ground truth's swd against the known patches (with the projections `rng` draws, as
+    `evaluate_method`'s), NaN without a truth or unseen cameras."""
+    if ref.unseen_truth is None:
+        return float("nan")
+    return swd(ref.unseen_truth, ref.known_patches, ref.unseen_mask, ref.known_mask,
+               rng=rng).distance
 
 
 def evaluate_method(ref: Reference, renders: MethodRenders, completed: np.ndarray,

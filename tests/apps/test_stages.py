@@ -25,7 +25,7 @@ SIZE = 64  # texture side
 FAST = {"steps": 4, "sync_steps": 2, "renoise_steps": 3}
 # The tiny models predict no better than the mean colour, so the default shrinkage (`model`)
 # would make every completion that mean: the tests of the passes and priors turn it off.
-PLAIN = {**FAST, "shrink": "none"}
+PLAIN = {**FAST, "shrink": "none", "detail": "none"}
 
 
 def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> dict[str, Path]:
@@ -103,7 +103,7 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
     inputs, mesh = upstream
     done = {}
     for mode in ("none", shrink):
-        params = CompleteParams(brush_patches=16, passes=1, shrink=mode, **FAST)
+        params = CompleteParams(brush_patches=16, passes=1, shrink=mode, detail="none", **FAST)
         done[mode] = read_texture_folder(_run(
             complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
             f"shrink_{mode}")["texture"])
@@ -122,6 +122,35 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
     new = ~known & mapped
     # the passes' draws are those of the run without shrinkage: only the weight differs
     np.testing.assert_allclose(shrunk[new], mean + weight * (plain[new] - mean), atol=2e-4)
+
+
+def test_complete_detail_adds_fine_detail_to_the_new_texels_only(upstream, tiny_model_folder,
+                                                               tmp_path):
+    from stages.apps.coverage import texel_map
+    from stages.apps.detail import high_pass
+
+    inputs, mesh = upstream
+    done = {}
+    # with the default shrinkage, the tiny model's completion is close to the flat mean colour:
+    # less fine detail than the known texels have, so the transfer has something to add
+    for mode in ("none", "geometry_nn"):
+        params = CompleteParams(brush_patches=16, passes=1, detail=mode, **FAST)
+        done[mode] = read_texture_folder(_run(
+            complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
+            f"detail_{mode}")["texture"])
+    gain = done["geometry_nn"].coverage["detail_gain"]
+    assert done["none"].coverage["detail_gain"] is None and 0.0 < gain <= 1.0, gain
+    mapped = texel_map(mesh, SIZE).mapped
+    known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
+                       srgb=False)[..., 0] > 0.5
+    plain, detailed = done["none"].albedo, done["geometry_nn"].albedo
+    new = ~known & mapped
+    assert np.abs(plain - detailed)[known | ~mapped].max() < 1e-4  # 16-bit PNG rounding
+    # the same completion underneath, with more fine detail in the new texels
+    energy = {m: float((high_pass(t, mapped, 2.0)[new] ** 2).mean())
+              for m, t in (("none", plain), ("geometry_nn", detailed))}
+    assert energy["geometry_nn"] > 1.5 * energy["none"], energy
+    assert np.abs(plain - detailed)[new].mean() > 1e-3
 
 
 def test_complete_skips_the_shrink_and_says_why_when_the_held_out_pass_cannot_run(
