@@ -51,22 +51,28 @@ def faces_in_rect(
             f"{camera.width}:{camera.height}, got {tuple(resolution)}: pass the size of the "
             "view image the rectangle is drawn on"
         )
-    box = np.asarray(rect, dtype=np.float64)
+    try:
+        box = np.asarray(rect, dtype=np.float64)
+    except (TypeError, ValueError):
+        box = np.empty(0)
     if box.shape != (4,) or not np.all(np.isfinite(box)):
-        raise ValueError(f"rect must be 4 finite numbers (x0, y0, x1, y1), got {rect!r}")
+        raise ValueError(
+            f"the rectangle must be 4 finite numbers (x0, y0, x1, y1), got {rect!r}"
+        )
     x0, y0, x1, y1 = (float(v) for v in box)
+    shown = f"the rectangle ({x0:g}, {y0:g}, {x1:g}, {y1:g})"
     if not (0.0 <= x0 < x1 <= width and 0.0 <= y0 < y1 <= height):
         raise ValueError(
-            f"rect ({x0:g}, {y0:g}, {x1:g}, {y1:g}) must have x0 < x1 and y0 < y1 and lie "
-            f"inside the {width} x {height} image: drag it within the image"
+            f"{shown} must have x0 < x1 and y0 < y1 and lie inside the {width} x {height} "
+            "image: drag it within the image"
         )
     # 1. The pixels whose centres c + 0.5 fall in [x0, x1) x [y0, y1).
     c0, c1 = math.ceil(x0 - 0.5), math.ceil(x1 - 0.5)
     r0, r1 = math.ceil(y0 - 0.5), math.ceil(y1 - 0.5)
     if c1 <= c0 or r1 <= r0:
         raise ValueError(
-            f"rect ({x0:g}, {y0:g}, {x1:g}, {y1:g}) holds no pixel centre of the {width} x "
-            f"{height} image: drag a larger rectangle"
+            f"{shown} holds no pixel centre of the {width} x {height} image: drag a larger "
+            "rectangle"
         )
     # 2. Cast their rays at the image's size and keep the faces hit.
     rays = dataclasses.replace(camera, width=width, height=height).rays()

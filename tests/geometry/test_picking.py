@@ -72,6 +72,7 @@ def test_an_image_of_another_size_is_cast_at_its_own_pixels(plane):
         ((10, 10, 10, 20), (64, 48), "x0 < x1"),
         ((0, 0, 10), (64, 48), "4 finite numbers"),
         ((0, 0, 10, float("nan")), (64, 48), "4 finite numbers"),
+        ((0, "a", 10, 10), (64, 48), "4 finite numbers"),
         ((10.1, 10.1, 10.4, 10.4), (64, 48), "holds no pixel centre"),
         ((0, 0, 10, 10), (64, 64), "aspect ratio 64:48"),
     ],
