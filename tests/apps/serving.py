@@ -24,6 +24,7 @@ meshes:
 stages:
   prepare_mesh: {}
   train: {}
+  delight: {}
   views: {}
   make_brush: {params: {source: view, patches: 4, resolution: 16, min_known: 0.5}}
 """

@@ -1,5 +1,5 @@
 """Upstream artifacts in the formats of .notes/formats.md, written for the stage tests: a
-prepared mesh, one view's partial texture, the split and the cameras."""
+prepared mesh, one view's partial texture, its de-lit image, the split and the cameras."""
 
 from __future__ import annotations
 
@@ -47,3 +47,12 @@ def write_view_artifacts(root: Path, mesh: Mesh, size: int) -> dict[str, Path]:
     entries = [{"id": f"view-{i:04d}", **camera.to_dict()} for i in range(3)]
     cameras.write_text(json.dumps({"cameras": entries}))
     return {"partial_textures": partial, "split": split, "cameras": cameras}
+
+
+def write_view_image(folder: Path, mesh: Mesh, size: int) -> None:
+    """delight.delit_views of the test view of `write_view_artifacts`: `<VIEW>/albedo.png`
+    (16-bit sRGB, the view's albedo image at its camera's 192 px) and index.json."""
+    view = one_view(mesh, RayCaster(mesh), true_texture(size), seed=0, resolution=192)
+    (folder / VIEW).mkdir(parents=True)
+    write_png(folder / VIEW / "albedo.png", view.image, bits=16)
+    (folder / "index.json").write_text(json.dumps({"views": [VIEW], "dropped": {}}))
