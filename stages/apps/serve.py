@@ -20,7 +20,12 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     DELETE /api/sessions/{id}                   cancel its jobs, unpin its runs
     POST   /api/sessions/{id}/fill              {"faces": [int], "brush": NAME?, "params": {}}
     POST   /api/sessions/{id}/brush             {"name": NAME, "faces": [int], "view": ID?,
-                                                 "source": "view" | "texture"}
+                                                 "source": "view" | "texture"}, or
+                                                {"name": NAME, "view": ID, "rect": [x0, y0, x1,
+                                                 y1]}: the faces the view sees in a rectangle
+                                                 of its image
+    GET    /api/sessions/{id}/views             the views a brush from a view may read
+    GET    /api/sessions/{id}/views/{view}/image.png   a view's de-lit image (16-bit sRGB)
     POST   /api/sessions/{id}/export            {"formats": ["glb" | "usdz"]}
     POST   /api/sessions/{id}/undo | /redo      queued like the others
     POST   /api/sessions/{id}/cancel            {"job": ID?}: that job, or all of the session's
@@ -59,7 +64,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from stages.apps.sessions import MAX_WORKERS, Base, Job, SessionManager
+from stages.apps.sessions import MAX_WORKERS, Base, Job, Session, SessionManager, SessionView
 from stages.apps.uploads import UploadError, read_upload, store_upload
 
 WEB = Path(__file__).with_name("web")  # the page: index.html, app.js
@@ -80,6 +85,9 @@ class _Request(BaseModel):
 
 
 Faces = Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=MAX_FACES)]
+Rect = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=4, max_length=4)
+]
 
 
 class CreateSession(_Request):
@@ -97,7 +105,10 @@ class Fill(_Request):
 class Brush(_Request):
     type: Literal["brush"] = "brush"
     name: str = Field(pattern=NAME)
-    faces: Faces = Field(description="faces whose texture the brush samples")
+    faces: Faces | None = Field(None, description="faces whose texture the brush samples")
+    rect: Rect | None = Field(
+        None, description="or [x0, y0, x1, y1] in pixels of the view's image: the faces its "
+        "camera sees there")
     source: Literal["view", "texture"] = Field(
         "view", description="the faces as a view sees them, or in the session's current texture")
     view: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
@@ -393,13 +404,16 @@ def create_app(
         session = session_of(sid)
         if isinstance(message, Cancel):
             raise AssertionError("cancel is not queued")
-        request = message.model_dump(exclude={"type"})
+        request = message.model_dump(exclude={"type", "rect"})
+        if isinstance(message, Brush):
+            request["faces"] = brush_faces(session, message)
         if isinstance(message, Fill | Brush):
-            if session.opened and max(message.faces) >= session.faces:
-                i = next(i for i, f in enumerate(message.faces) if f >= session.faces)
+            faces = request["faces"]
+            if session.opened and max(faces) >= session.faces:
+                i = next(i for i, f in enumerate(faces) if f >= session.faces)
                 raise RequestError(
                     422,
-                    f"faces.{i}: face {message.faces[i]} out of range (the "
+                    f"faces.{i}: face {faces[i]} out of range (the "
                     f"mesh has {session.faces} faces)",
                     f"faces.{i}",
                 )
@@ -407,6 +421,45 @@ def create_app(
                 message.params
             )
         return manager.submit(sid, message.type, request)
+
+    def brush_faces(session: Session, message: Brush) -> list[int]:
+        """A brush's faces: those it lists, or those its view's camera sees inside its
+        rectangle (ray cast over the rectangle's pixels)."""
+        if message.faces is not None and message.rect is not None:
+            raise RequestError(422, "rect: give faces or a rectangle on a view image, not both",
+                               "rect")
+        if message.faces is not None:
+            return message.faces
+        if message.rect is None:
+            raise RequestError(422, "faces: give faces (face indices of mesh.json), or view "
+                               "and rect (a rectangle on that view's image)", "faces")
+        if message.source == "texture":
+            raise RequestError(422, "rect: a rectangle is drawn on a view image; a brush from "
+                               "the current texture takes faces", "rect")
+        if message.view is None:
+            raise RequestError(422, "view: name the view the rectangle is drawn on (an id "
+                               f"GET /api/sessions/{session.id}/views lists)", "view")
+        view = view_of(session, message.view, 422)
+        try:
+            return manager.faces_in_rect(session, view, message.rect)
+        except ValueError as exc:
+            raise RequestError(422, f"rect: {exc}", "rect") from None
+
+    def view_of(session: Session, view: str, status: int) -> SessionView:
+        """A view of the session with its image, or a RequestError naming the field."""
+        try:
+            views = manager.views(session)
+        except LookupError as exc:
+            raise RequestError(409, str(exc), "view") from None
+        if view not in views:
+            shown = view if len(view) <= 40 else view[:37] + "..."
+            raise RequestError(
+                status,
+                f"view: no view {shown!r} with an image in this session; views: "
+                f"{', '.join(views) or 'none'}",
+                "view",
+            )
+        return views[view]
 
     @app.get("/")
     async def page() -> FileResponse:
@@ -494,7 +547,8 @@ def create_app(
         return _job_reply(operation(sid, body))
 
     @app.post("/api/sessions/{sid}/brush")
-    async def brush(sid: str, body: Brush) -> JSONResponse:
+    def brush(sid: str, body: Brush) -> JSONResponse:
+        """A plain function: a rectangle is ray cast in FastAPI's thread pool, not the loop."""
         return _job_reply(operation(sid, body))
 
     @app.post("/api/sessions/{sid}/export")
@@ -540,6 +594,25 @@ def create_app(
             "faces": working.faces.tolist(),
             "uv": working.uv.astype("float32").tolist(),
         }
+
+    @app.get("/api/sessions/{sid}/views")
+    def views(sid: str) -> dict:
+        """The back-projected views of the session's mesh a brush from a view may read, with
+        the size of their images (the pixels a brush's rect is in)."""
+        session = session_of(sid)
+        try:
+            found = manager.views(session)
+        except LookupError as exc:
+            raise RequestError(409, str(exc)) from None
+        return {"views": [v.summary() for v in found.values()]}
+
+    @app.get("/api/sessions/{sid}/views/{view}/image.png")
+    def view_image(sid: str, view: str) -> FileResponse:
+        """A view's de-lit image (what back-projection made its partial texture from)."""
+        path = view_of(session_of(sid), view, 404).image.resolve()
+        if not path.is_relative_to(manager.store.root.resolve()):
+            raise RequestError(403, "refused: the file is outside the store", "view")
+        return FileResponse(path, media_type="image/png")
 
     @app.get("/api/sessions/{sid}/texture.png")
     async def texture(sid: str) -> FileResponse:
@@ -597,9 +670,10 @@ def create_app(
                 if sending in done:
                     await websocket.send_json(sending.result())
                     sending = asyncio.ensure_future(q.get())
-                if receiving in done:
-                    text = receiving.result()
-                    await websocket.send_json(_ws_reply(sid, text))
+                if receiving in done:  # answered in a thread: a brush's rect is ray cast
+                    reply = await asyncio.get_running_loop().run_in_executor(
+                        None, _ws_reply, sid, receiving.result())
+                    await websocket.send_json(reply)
                     receiving = asyncio.ensure_future(_receive(websocket))
         except Exception:  # the client went away (however the server says so)
             pass

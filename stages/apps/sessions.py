@@ -15,6 +15,11 @@ it has succeeded, so nothing half-made is left; the next operation starts a new 
 Operations of one session run one at a time, in the order they were asked for; sessions run side
 by side.
 
+The views a brush from a view may read (`SessionManager.views`) are found by lineage of the DAG's
+brush run: the partial textures and cameras it read, and the de-lit images (delight.delit_views)
+the back-projection of those partial textures read; `faces_in_rect` turns a rectangle on such an
+image into the faces its camera sees there (`stages.geometry.picking`).
+
 `SessionManager` has no web code: `emit(session_id, event)` is how it tells the server what
 happens (events are JSON-ready dicts, see `Job.event`).
 """
@@ -148,6 +153,20 @@ class Session:
                 for i, e in enumerate(self.exports)
             ],
         }
+
+
+@dataclass(frozen=True)
+class SessionView:
+    """A back-projected view a session's brush from a view may read: its id, its de-lit image
+    (albedo.png, 16-bit sRGB) and that image's size in pixels."""
+
+    id: str
+    image: Path
+    width: int
+    height: int
+
+    def summary(self) -> dict[str, Any]:
+        return {"id": self.id, "width": self.width, "height": self.height}
 
 
 def _count_faces(params: dict[str, Any]) -> int:
@@ -498,6 +517,86 @@ class SessionManager:
         if not path.exists():
             atomic_write(path, text)
         return path
+
+    # views
+    def views(self, session: Session) -> dict[str, SessionView]:
+        """The back-projected views of the session's mesh that have a de-lit image, by id, in
+        the order backproject kept them: what a brush with source 'view' may read. LookupError
+        (saying what the DAG lacks) when its brush reads no views, or they have no images."""
+        if not session.opened:
+            raise LookupError("the session is still opening: wait for its open job")
+        brush = self._manifest(session.base_outputs[session.base.brush]["key"])
+        partial, backproject = self._input(brush, "partial_textures")
+        cameras, _ = self._input(brush, "cameras")
+        if partial is None or cameras is None:
+            raise LookupError(
+                f"the DAG's brush instance {session.base.brush!r} reads no views "
+                "(partial_textures and cameras): views need a DAG with backproject and "
+                "sample_cameras"
+            )
+        images, _ = self._input(backproject, "delit_views")
+        if images is None:
+            raise LookupError(
+                "the back-projection of the DAG's views read no de-lit view images "
+                "(delight.delit_views): view images need a DAG with delight before backproject"
+            )
+        from PIL import Image
+
+        found = {}
+        for view in json.loads((partial / "index.json").read_text())["views"]:
+            image = images / view / "albedo.png"
+            if image.is_file():
+                with Image.open(image) as opened:
+                    width, height = opened.size
+                found[view] = SessionView(view, image, width, height)
+        return found
+
+    def faces_in_rect(self, session: Session, view: SessionView,
+                      rect: list[float]) -> list[int]:
+        """The faces of the session's working mesh that the camera of `view` sees inside
+        `rect` (x0, y0, x1, y1) in pixels of the view's image; ValueError for a rectangle off
+        the image or one that sees no face, saying what to do."""
+        from stages.apps.artifacts import read_camera
+        from stages.geometry.picking import faces_in_rect
+        from stages.geometry.raycast import RayCaster
+        from stages.io.mesh_artifact import load_prepared
+
+        brush = self._manifest(session.base_outputs[session.base.brush]["key"])
+        cameras, _ = self._input(brush, "cameras")
+        mesh = load_prepared(self.store.output_path(
+            session.base_outputs[session.base.mesh]["mesh"])).mesh
+        faces = faces_in_rect(mesh, read_camera(cameras, view.id), RayCaster(mesh), rect,
+                              (view.width, view.height))
+        if not len(faces):
+            raise ValueError(
+                f"view {view.id} sees no face of the mesh inside the rectangle "
+                f"{[round(float(v), 1) for v in rect]}: drag it over the object"
+            )
+        return [int(f) for f in faces]
+
+    def _manifest(self, key: str) -> dict[str, Any]:
+        manifest = self.store.read_manifest(key)
+        if manifest is None:
+            raise LookupError(f"run {key[:16]} is not in the store (removed by hand?): delete "
+                              "this session and open a new one")
+        return manifest
+
+    def _input(self, manifest: dict[str, Any], name: str) -> tuple[Path | None, dict | None]:
+        """(path, manifest of the run that made it) of input `name` of a run's manifest; (None,
+        None) when the run had no such input (the run that made it is found by the output's
+        digest when its own key was superseded and collected)."""
+        entry = manifest.get("inputs", {}).get(name)
+        if not entry or "digests" not in entry:
+            return None, None
+        (mesh, digest), = entry["digests"].items()
+        producer = self.store.read_manifest(entry["keys"][mesh])
+        if producer is None and self.store.producer_of(digest):
+            producer = self.store.read_manifest(self.store.producer_of(digest))
+        output = entry["source"].rsplit(".", 1)[1]
+        if producer is None or producer["outputs"].get(output, {}).get("digest") != digest:
+            raise LookupError(f"the run that made the {name} input is not in the store: "
+                              "delete this session and open a new one")
+        return self.store.output_path(producer["outputs"][output]), producer
 
     # pins
     def _pin(self, session: Session, keys: set[str]) -> None:
