@@ -1,5 +1,6 @@
 // The page of `gloss serve`: a session's mesh with its current texture, face selection by
-// painting, and the session's operations over its WebSocket. three.js comes from npm (make setup).
+// painting, a rectangle on a view image for a reference, and the session's operations over its
+// WebSocket. three.js comes from npm (make setup).
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
@@ -85,6 +86,7 @@ async function loadMesh() {
   selected.clear();
   showSelection();
   await loadTexture();
+  await loadViews();
   document.body.dataset.loaded = sid;  // the mesh and its texture are shown (tests wait for it)
 }
 
@@ -169,6 +171,74 @@ function paint(e) {
   showSelection();
 }
 
+// --- a reference from a rectangle on a view image ---------------------------------------------
+let rect = null;  // [x0, y0, x1, y1] in pixels of the view image, as the brush request takes it
+let dragFrom = null;  // where a drag started, in pixels of the image
+
+async function loadViews() {
+  let views = [];
+  try {
+    ({ views } = await api("GET", `/api/sessions/${sid}/views`));
+  } catch (e) {
+    status(`no rectangle on a view: ${e.message}`);
+  }
+  $("viewpanel").style.display = views.length ? "" : "none";
+  $("views").innerHTML = views.map(
+    (v) => `<option value="${v.id}">${v.id} (${v.width} x ${v.height})</option>`).join("");
+  if (views.length) showView();
+}
+
+function showView() {
+  const image = $("viewimage"), view = $("views").value;
+  setRect(null);
+  image.onload = () => {
+    $("viewrect").width = image.clientWidth;
+    $("viewrect").height = image.clientHeight;
+    drawRect();
+    document.body.dataset.view = view;  // the image is shown (tests wait for it)
+  };
+  image.src = withToken(`/api/sessions/${sid}/views/${view}/image.png`);
+}
+
+function imagePixel(e) {  // the pointer in pixels of the image, inside it
+  const image = $("viewimage"), scale = image.naturalWidth / image.clientWidth;
+  const box = $("viewrect").getBoundingClientRect();
+  return [Math.min(Math.max((e.clientX - box.left) * scale, 0), image.naturalWidth),
+          Math.min(Math.max((e.clientY - box.top) * scale, 0), image.naturalHeight)];
+}
+
+function setRect(value) {
+  rect = value;
+  $("rect").textContent = rect ? `${rect.map(Math.round).join(", ")} (x0, y0, x1, y1)`
+                               : "no rectangle";
+}
+
+function drawRect() {
+  const canvas = $("viewrect"), context = canvas.getContext("2d");
+  context.clearRect(0, 0, canvas.width, canvas.height);
+  if (!rect) return;
+  const scale = canvas.width / $("viewimage").naturalWidth;
+  const [x0, y0, x1, y1] = rect.map((v) => v * scale);
+  context.fillStyle = "rgba(255, 48, 48, 0.25)";
+  context.strokeStyle = "#ff3030";
+  context.lineWidth = 2;
+  context.fillRect(x0, y0, x1 - x0, y1 - y0);
+  context.strokeRect(x0, y0, x1 - x0, y1 - y0);
+}
+
+$("viewrect").addEventListener("pointerdown", (e) => {
+  dragFrom = imagePixel(e);
+  $("viewrect").setPointerCapture(e.pointerId);
+});
+$("viewrect").addEventListener("pointermove", (e) => {
+  if (!dragFrom) return;
+  const [x, y] = imagePixel(e), [x0, y0] = dragFrom;
+  setRect([Math.min(x, x0), Math.min(y, y0), Math.max(x, x0), Math.max(y, y0)]);
+  drawRect();
+});
+$("viewrect").addEventListener("pointerup", () => { dragFrom = null; });
+$("views").onchange = showView;
+
 // --- the session --------------------------------------------------------------------------------
 function connect() {
   if (ws) ws.close();
@@ -191,7 +261,12 @@ function connect() {
       await loadTexture();
       if (event.kind === "fill") { selected.clear(); showSelection(); }
     }
-    if (event.type === "done" && event.kind === "brush") { selected.clear(); showSelection(); }
+    if (event.type === "done" && event.kind === "brush") {
+      selected.clear();
+      showSelection();
+      setRect(null);
+      drawRect();
+    }
     if (event.type === "done" && event.kind === "export") {
       const name = `${meshName}.glb`;
       const url = withToken(`/api/sessions/${sid}/exports/${event.result.export}/${name}`);
@@ -236,6 +311,10 @@ $("reference").onclick = () => {
   if (!selected.size) return status("select the reference faces first");
   send({ type: "brush", name: $("refname").value, faces: [...selected],
          source: $("refsource").value });
+};
+$("rectref").onclick = () => {
+  if (!rect) return status("drag a rectangle on the view image first");
+  send({ type: "brush", name: $("refname").value, view: $("views").value, rect });
 };
 $("undo").onclick = () => send({ type: "undo" });
 $("redo").onclick = () => send({ type: "redo" });
