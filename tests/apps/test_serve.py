@@ -23,10 +23,11 @@ from stages.apps.brush import load_brush  # noqa: E402
 from stages.apps.coverage import texel_map  # noqa: E402
 from stages.apps.fill import selection_from_faces  # noqa: E402
 from stages.apps.serve import create_app, three_folder  # noqa: E402
-from stages.geometry.raycast import RayCaster  # noqa: E402
+from stages.geometry.raycast import RayCaster, render_gbuffer  # noqa: E402
 from stages.io.mesh_artifact import load_prepared  # noqa: E402
 from tests.apps.scenes import one_view, true_texture  # noqa: E402
 from tests.apps.serving import DAG, FACES_A, FACES_B, FAST, FISH_DAG, gloss_serve, wait_job  # noqa: E402
+from tests.apps.upstream import VIEW  # noqa: E402
 
 JSON = {"content-type": "application/json"}
 
@@ -146,6 +147,42 @@ def test_a_brush_from_a_region_of_the_current_texture_samples_that_texture(sessi
     refused = client.post(f"/api/sessions/{sid}/brush", json={
         "name": "x", "faces": FACES_A, "source": "texture", "view": "view-0000"})
     assert refused.status_code == 422 and "reads no view" in refused.json()["error"]
+
+
+def _faces_seen(app, sid, rect):
+    """The faces the test view's camera (tests/apps/upstream.py's, 192 px) sees at the pixels
+    image[y0:y1, x0:x1] of a whole-pixel rectangle, from the geometry buffer of the view."""
+    from stages.geometry.sampling import sample_global_cameras
+
+    mesh = _prepared_mesh(app, sid)
+    camera = sample_global_cameras(1, np.random.default_rng(0), resolution=192)[0]
+    x0, y0, x1, y1 = (int(v) for v in rect)
+    seen = np.unique(render_gbuffer(mesh, camera, RayCaster(mesh)).face_id[y0:y1, x0:x1])
+    return seen[seen >= 0]
+
+
+def test_a_brush_from_a_rectangle_on_a_view_image_has_the_faces_it_sees(session):
+    sid, _, _, app, client = session
+    assert client.get(f"/api/sessions/{sid}/views").json() == {
+        "views": [{"id": VIEW, "width": 192, "height": 192}]}
+    image = client.get(f"/api/sessions/{sid}/views/{VIEW}/image.png")
+    assert image.status_code == 200 and image.headers["content-type"] == "image/png"
+    assert _pixels(image.content).shape == (192, 192, 3)
+    rect = [60, 50, 130, 120]
+    reply = client.post(f"/api/sessions/{sid}/brush",
+                        json={"name": "boxed", "view": VIEW, "rect": rect})
+    assert reply.status_code == 202, reply.text
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "done" and job["result"]["brush"] == "boxed", job
+    manager = app.app.state.manager
+    step = manager.get(sid).brushes["boxed"]
+    faces = np.loadtxt(step.params["faces"], dtype=np.int64, ndmin=1)
+    expected = _faces_seen(app, sid, rect)
+    assert len(expected) > 20 and np.array_equal(faces, expected)
+    assert step.params["source"] == "view" and step.params["view"] == VIEW
+    brush = load_brush(manager.store.output_path(step.outputs["brush"]))
+    assert brush.source == "view" and brush.info["faces"] == len(expected)
+    assert "boxed" in client.get(f"/api/sessions/{sid}").json()["session"]["brushes"]
 
 
 def test_fill_changes_the_selection_only_and_undo_restores_it(session):
@@ -319,6 +356,26 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
         ("post", f"/api/sessions/{sid}/export", {"json": {"formats": ["exe"]}}, 422, "formats.0"),
         ("post", f"/api/sessions/{sid}/cancel", {"json": {"job": 5}}, 422, "job"),
         ("delete", "/api/sessions/0123456789abcdef0123456789abcdef", {}, 404, "session"),
+        *(
+            ("post", f"/api/sessions/{sid}/brush", {"json": {"name": "r", **body}}, status, field)
+            for body, status, field in [
+                ({"view": VIEW, "rect": [0, 0, 10]}, 422, "rect"),
+                ({"view": VIEW, "rect": ["a", 0, 10, 10]}, 422, "rect.0"),
+                ({"view": VIEW, "rect": [0, 0, 500, 10]}, 422, "rect"),  # off the image
+                ({"view": VIEW, "rect": [50, 50, 10, 10]}, 422, "rect"),  # x1 < x0
+                ({"view": VIEW, "rect": [10.1, 10.1, 10.4, 10.4]}, 422, "rect"),  # no pixel
+                ({"view": VIEW, "rect": [0, 0, 5, 5]}, 422, "rect"),  # background only
+                ({"rect": [60, 50, 130, 120]}, 422, "view"),
+                ({"view": "view-9999", "rect": [60, 50, 130, 120]}, 422, "view"),
+                ({"view": "../x", "rect": [60, 50, 130, 120]}, 422, "view"),
+                ({"view": VIEW, "rect": [60, 50, 130, 120], "faces": [1]}, 422, "rect"),
+                ({"view": VIEW}, 422, "faces"),
+                ({"rect": [60, 50, 130, 120], "source": "texture"}, 422, "rect"),
+            ]
+        ),
+        ("get", f"/api/sessions/{sid}/views/view-9999/image.png", {}, 404, "view"),
+        ("get", f"/api/sessions/{sid}/views/..%2F..%2Fpins.json/image.png", {}, 404, None),
+        ("get", f"/api/sessions/{sid}/views/%2e%2e/image.png", {}, 404, "view"),
         ("get", f"/api/sessions/{sid}/jobs/0123456789abcdef", {}, 404, "job"),
     ]
     with _client(app) as client:
@@ -327,6 +384,11 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
             assert reply.status_code == status, (url, kwargs, reply.text)
             body = reply.json()
             assert body["error"] and body["field"] == field, (url, body)
+        for rect, says in [([0, 0, 5, 5], "sees no face of the mesh"),
+                           ([0, 0, 500, 10], "inside the 192 x 192 image")]:
+            reply = client.post(f"/api/sessions/{sid}/brush",
+                                json={"name": "r", "view": VIEW, "rect": rect})
+            assert says in reply.json()["error"], reply.json()
         with _ws(client, "/api/sessions/0123456789abcdef0123456789abcdef/events") as ws:
             reply = ws.receive_json()
             assert reply["type"] == "error" and reply["field"] == "session", reply
@@ -341,6 +403,9 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
                 (json.dumps({"type": "fill"}), "fill.faces"),
                 (json.dumps({"type": "fill", "faces": ["a"]}), "fill.faces.0"),
                 (json.dumps({"type": "cancel", "job": "../../x"}), "cancel.job"),
+                (json.dumps({"type": "brush", "name": "r", "view": VIEW, "rect": [0, 0, 5, 5]}),
+                 "rect"),
+                (json.dumps({"type": "brush", "name": "r", "rect": [1, 2, 3]}), "brush.rect"),
                 ("x" * 5000, None),
             ]:
                 ws.send_text(text)
@@ -385,7 +450,7 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
 
 
 OPS = ("fill", "brush", "export", "undo", "redo", "cancel")
-KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "x")
+KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "rect", "x")
 
 
 def _random_json(rng, depth):
@@ -441,9 +506,10 @@ def test_the_page_three_js_and_the_working_mesh_are_served(served, session):
         assert alpha.shape == _pixels(_texture(client, sid)).shape[:2] and alpha.max() == 255
     with _client(create_app(store, folder / "dag.yaml", token="s3cret")) as client:
         assert client.get("/").status_code == 200  # the page asks for the token itself
-        url = f"/api/sessions/{sid}/texture.png"
-        assert client.get(url).status_code == 401
-        assert client.get(f"{url}?token=s3cret").status_code == 200
+        for url in (f"/api/sessions/{sid}/texture.png",
+                    f"/api/sessions/{sid}/views/{VIEW}/image.png"):
+            assert client.get(url).status_code == 401
+            assert client.get(f"{url}?token=s3cret").status_code == 200
 
 
 def _chromium():
@@ -588,6 +654,72 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             assert not errors, errors
     finally:
         browser.quit()
+
+
+def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, session):
+    """In chromium: drag a rectangle on the view image, make a reference from it (its faces are
+    those the view sees there), paint faces, fill them with it; the texture changes."""
+    import httpx
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    folder, store = served
+    sid, _, _, app, _ = session
+    browser = _chromium()
+    try:
+        with gloss_serve(folder, store) as (base, printed):
+            before = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+            browser.get(f"{base}/#session={sid}")
+            wait = WebDriverWait(browser, 90, poll_frequency=0.2)
+            status = lambda d: d.find_element(By.ID, "status").text  # noqa: E731
+            wait.until(lambda d: d.execute_script("return document.body.dataset.view") == VIEW)
+            wait.until(lambda d: d.execute_script("return document.body.dataset.loaded") == sid)
+            browser.execute_script(
+                f"document.getElementById('params').value = '{json.dumps(FAST)}';")
+            # a drag of 80 x 60 px of the page about the image's centre: in pixels of the 192 px
+            # image, 80 and 60 times 192 over the width it is shown at
+            image = browser.find_element(By.ID, "viewrect")
+            browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", image)
+            (ActionChains(browser).move_to_element_with_offset(image, -40, -30).click_and_hold()
+             .move_by_offset(40, 30).move_by_offset(40, 30).release().perform())
+            shown = browser.find_element(By.ID, "rect").text
+            rect = [int(v) for v in shown.split(" (")[0].split(", ")]
+            scale = 192 / browser.execute_script("return arguments[0].clientWidth;", image)
+            assert abs(rect[2] - rect[0] - 80 * scale) <= 3, (shown, scale)
+            assert abs(rect[3] - rect[1] - 60 * scale) <= 3, (shown, scale)
+            assert abs((rect[0] + rect[2]) / 2 - 96) <= 3, shown  # about the centre
+            browser.find_element(By.ID, "refname").clear()
+            browser.find_element(By.ID, "refname").send_keys("boxed_page")
+            browser.find_element(By.ID, "rectref").click()
+            wait.until(lambda d: d.find_element(By.ID, "brush").get_attribute("value")
+                       == "boxed_page" or "failed" in status(d) or "error" in status(d))
+            assert "brush done" in status(browser), status(browser) + "".join(printed)
+            assert browser.find_element(By.ID, "rect").text == "no rectangle"
+            canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
+            browser.execute_script("document.getElementById('radius').value = '0.05';")
+            (ActionChains(browser).key_down(Keys.SHIFT).move_to_element_with_offset(canvas, 0, 0)
+             .click_and_hold().move_by_offset(30, 10).release().key_up(Keys.SHIFT).perform())
+            count = int(browser.find_element(By.ID, "count").text)
+            assert count > 0, "shift + drag selected no face"
+            browser.find_element(By.ID, "fill").click()
+            wait.until(lambda d: "fill done" in status(d) or "failed" in status(d))
+            assert "fill done" in status(browser), status(browser) + "".join(printed)
+            state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
+            after = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+    finally:
+        browser.quit()
+    assert state["history"][-1]["brush"] == "boxed_page"
+    assert state["history"][-1]["faces"] == count
+    assert np.any(_pixels(before) != _pixels(after))
+    # the brush's faces are those the view sees in the rectangle the page showed (rounded)
+    saved = json.loads((store / "sessions" / sid / "session.json").read_text())
+    faces = np.loadtxt(store / saved["brushes"]["boxed_page"]["params"]["faces"], dtype=np.int64,
+                       ndmin=1)
+    inner = _faces_seen(app, sid, [rect[0] + 1, rect[1] + 1, rect[2] - 1, rect[3] - 1])
+    outer = _faces_seen(app, sid, [rect[0] - 1, rect[1] - 1, rect[2] + 1, rect[3] + 1])
+    assert set(inner) <= set(faces) <= set(outer) and len(inner) > 20
 
 
 def test_the_page_fills_a_tenth_of_the_fish_from_a_reference_it_picked(tmp_path, monkeypatch):

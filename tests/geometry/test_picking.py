@@ -30,17 +30,17 @@ def _projected(mesh, camera):
 
 def test_a_rectangle_gives_the_faces_seen_at_its_pixels(plane):
     mesh, caster = plane
-    rect = (5, 10, 32, 30)  # the left half of the plane, rows 10-29
+    rect = (5, 20, 40, 30)  # a wide, short band: columns 5-39, rows 20-29
     faces = faces_in_rect(mesh, CAMERA, caster, rect, (64, 48))
     g = render_gbuffer(mesh, CAMERA, caster)
-    seen = np.unique(g.face_id[10:30, 5:32])
+    seen = np.unique(g.face_id[20:30, 5:40])
     assert faces.dtype == np.int64 and np.array_equal(faces, seen[seen >= 0])
     corners = _projected(mesh, CAMERA)
-    assert faces.size and np.all(corners[faces, :, 0].min(axis=1) < 32)  # none right of it
-    assert np.all(corners[faces, :, 1].min(axis=1) < 30)
-    assert np.all(corners[faces, :, 1].max(axis=1) > 10)
+    assert faces.size and np.all(corners[faces, :, 0].min(axis=1) < 40)  # none right of it
+    assert np.all(corners[faces, :, 1].min(axis=1) < 30)  # none below it
+    assert np.all(corners[faces, :, 1].max(axis=1) > 20)  # none above it
     centre = corners.mean(axis=1)
-    inside = (centre[:, 0] > 12) & (centre[:, 0] < 30) & (centre[:, 1] > 12) & (centre[:, 1] < 28)
+    inside = (centre[:, 0] > 17) & (centre[:, 0] < 38) & (centre[:, 1] > 22) & (centre[:, 1] < 28)
     assert inside.sum() > 10 and set(np.flatnonzero(inside)) <= set(faces)
 
 
