@@ -9,7 +9,13 @@ from stages.geometry.lit import orbit_cameras
 from stages.geometry.patches import render_patches
 from stages.geometry.raycast import RayCaster, render_gbuffer
 from stages.geometry.texture import render_material
-from stages.metrics.protocol import EvalCameras, method_renders
+from stages.metrics.protocol import (
+    EvalCameras,
+    evaluate_method,
+    method_renders,
+    reference_renders,
+    truth_swd,
+)
 from tests.geometry.render_meshes import uv_sphere
 
 
@@ -42,3 +48,25 @@ def test_method_renders_leave_out_a_region_without_cameras():
     renders = method_renders(sphere, RayCaster(sphere), eval_cams,
                              {"a": np.zeros((8, 8, 3), np.float32)})
     assert renders["a"].unseen is None and renders["a"].known.shape == (2, 16, 16, 3)
+
+
+def test_the_truths_own_swd_is_what_the_truth_as_a_method_scores():
+    sphere = uv_sphere()
+    caster = RayCaster(sphere)
+    cams = orbit_cameras(6, size=64, elevation_deg=30.0)
+    eval_cams = EvalCameras(unseen=cams[:3], known=cams[3:], opposite=orbit_cameras(1, 64)[0])
+    rng = np.random.default_rng(1)
+    partial, truth = rng.random((2, 64, 64, 3), dtype=np.float32)
+    alpha = np.ones((64, 64), np.float32)
+    ref = reference_renders(sphere, caster, eval_cams, partial, alpha, truth)
+    mapped = np.ones((64, 64), bool)
+    flat = np.full_like(truth, 0.5)
+    renders = method_renders(sphere, caster, eval_cams, {"truth": truth, "flat": flat})
+    scored = {name: evaluate_method(ref, r, tex, mapped, alpha, truth,
+                                    np.random.default_rng(3))["swd"]
+              for (name, r), tex in zip(renders.items(), (truth, flat), strict=True)}
+    assert truth_swd(ref, np.random.default_rng(3)) == scored["truth"]
+    # a flat texture is further from the known patches of noise than the truth's noise is
+    assert scored["flat"] > scored["truth"] > 0.0
+    no_truth = reference_renders(sphere, caster, eval_cams, partial, alpha, None)
+    assert np.isnan(truth_swd(no_truth, np.random.default_rng(3)))
