@@ -32,6 +32,14 @@ def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> di
     return run_stage(stage, params, inputs, tmp / name, seed=seed)
 
 
+def _complete_each(inputs: dict, model: Path, tmp: Path, field: str, modes, **params) -> dict:
+    """One-pass completions with 16 brush patches, one per value of parameter `field`: the
+    texture folders read, by value."""
+    return {mode: read_texture_folder(_run(
+        complete, CompleteParams(brush_patches=16, passes=1, **{field: mode}, **params),
+        {**inputs, "model": model}, tmp, f"{field}_{mode}")["texture"]) for mode in modes}
+
+
 @pytest.fixture(scope="module")
 def upstream(tmp_path_factory):
     root = tmp_path_factory.mktemp("upstream")
@@ -83,13 +91,9 @@ def test_complete_passes_average_only_what_the_model_made(completed, upstream,
 def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
         upstream, tiny_prior_model_folder, tmp_path):
     inputs, _ = upstream
-    done = {}
-    for prior in ("surface", "geometry"):
-        params = CompleteParams(brush_patches=16, passes=1, prior=prior, **PLAIN)
-        done[prior] = read_texture_folder(_run(
-            complete, params, {**inputs, "model": tiny_prior_model_folder}, tmp_path,
-            prior)["texture"])
-        assert done[prior].coverage["prior"] == prior
+    done = _complete_each(inputs, tiny_prior_model_folder, tmp_path, "prior",
+                          ("surface", "geometry"), **PLAIN)
+    assert [done[prior].coverage["prior"] for prior in done] == ["surface", "geometry"]
     known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
                        srgb=False)[..., 0] > 0.5
     a, b = done["surface"].albedo, done["geometry"].albedo
@@ -101,12 +105,8 @@ def test_complete_shows_a_prior_model_the_surface_prior_or_the_geometry_prior(
 def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight(
         upstream, tiny_model_folder, tmp_path, shrink):
     inputs, mesh = upstream
-    done = {}
-    for mode in ("none", shrink):
-        params = CompleteParams(brush_patches=16, passes=1, shrink=mode, detail="none", **FAST)
-        done[mode] = read_texture_folder(_run(
-            complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
-            f"shrink_{mode}")["texture"])
+    done = _complete_each(inputs, tiny_model_folder, tmp_path, "shrink", ("none", shrink),
+                          detail="none", **FAST)
     weight = done[shrink].coverage["shrink_weight"]
     # below 1 (the scene's texture does not follow curvature, and the tiny model predicts it
     # no better than the mean), so the check bites
@@ -130,14 +130,10 @@ def test_complete_detail_adds_fine_detail_to_the_new_texels_only(upstream, tiny_
     from stages.apps.detail import high_pass
 
     inputs, mesh = upstream
-    done = {}
     # with the default shrinkage, the tiny model's completion is close to the flat mean colour:
     # less fine detail than the known texels have, so the transfer has something to add
-    for mode in ("none", "geometry_nn"):
-        params = CompleteParams(brush_patches=16, passes=1, detail=mode, **FAST)
-        done[mode] = read_texture_folder(_run(
-            complete, params, {**inputs, "model": tiny_model_folder}, tmp_path,
-            f"detail_{mode}")["texture"])
+    done = _complete_each(inputs, tiny_model_folder, tmp_path, "detail", ("none", "geometry_nn"),
+                          **FAST)
     gain = done["geometry_nn"].coverage["detail_gain"]
     assert done["none"].coverage["detail_gain"] is None and 0.0 < gain <= 1.0, gain
     mapped = texel_map(mesh, SIZE).mapped

@@ -19,11 +19,17 @@ from stages.metrics.protocol import (
 from tests.geometry.render_meshes import uv_sphere
 
 
-def test_method_renders_are_those_of_each_texture_rendered_alone():
+def _scene(count: int, size: int):
+    """A UV sphere, its ray caster and evaluation cameras: 3 unseen, `count - 3` known and an
+    opposite one, `size` px."""
     sphere = uv_sphere()
-    caster = RayCaster(sphere)
-    cams = orbit_cameras(5, size=32, elevation_deg=30.0)
-    eval_cams = EvalCameras(unseen=cams[:3], known=cams[3:], opposite=orbit_cameras(1, 48)[0])
+    cams = orbit_cameras(count, size=size, elevation_deg=30.0)
+    return sphere, RayCaster(sphere), EvalCameras(unseen=cams[:3], known=cams[3:],
+                                                  opposite=orbit_cameras(1, size)[0])
+
+
+def test_method_renders_are_those_of_each_texture_rendered_alone():
+    sphere, caster, eval_cams = _scene(5, 32)
     rng = np.random.default_rng(0)
     textures = {"a": rng.random((64, 64, 3), dtype=np.float32),
                 "b": rng.random((32, 32, 3), dtype=np.float32)}
@@ -51,10 +57,7 @@ def test_method_renders_leave_out_a_region_without_cameras():
 
 
 def test_the_truths_own_swd_is_what_the_truth_as_a_method_scores():
-    sphere = uv_sphere()
-    caster = RayCaster(sphere)
-    cams = orbit_cameras(6, size=64, elevation_deg=30.0)
-    eval_cams = EvalCameras(unseen=cams[:3], known=cams[3:], opposite=orbit_cameras(1, 64)[0])
+    sphere, caster, eval_cams = _scene(6, 64)
     rng = np.random.default_rng(1)
     partial, truth = rng.random((2, 64, 64, 3), dtype=np.float32)
     alpha = np.ones((64, 64), np.float32)
