@@ -161,6 +161,8 @@ def select_references(
             else:
                 candidates = np.argsort(distance, kind="stable")[:count]
     # 2. NNFM votes and mean nearest-neighbour distances.
+    import torch
+
     t = targets.vectors[targets.valid].astype(np.float32)
     if len(t) > _MAX_TARGET_FEATURES:
         t = t[:: -(-len(t) // _MAX_TARGET_FEATURES)]
@@ -170,9 +172,12 @@ def select_references(
     if len(t) == 0 or not r_valid.any():
         return candidates[:count].astype(np.int64)
     flat = r.reshape(c * l_, -1)
-    d2 = (t**2).sum(1)[:, None] - 2.0 * t @ flat.T + (flat**2).sum(1)[None]  # (nT, C L)
-    d2 = np.where(r_valid.reshape(1, -1), d2, np.inf).reshape(len(t), c, l_)
-    per_ref = d2.min(axis=2)  # (nT, C) nearest descriptor within each reference
+    # (nT, C L) squared distances, in place (the matrix is large); invalid locations at inf
+    d2 = 2.0 * t @ flat.T
+    np.subtract((t**2).sum(1)[:, None], d2, out=d2)
+    d2 += np.where(r_valid.reshape(-1), (flat**2).sum(1), np.float32(np.inf))[None]
+    # (nT, C) nearest descriptor within each reference (torch's min: threaded, exact)
+    per_ref = torch.from_numpy(d2).view(len(t), c, l_).amin(dim=2).numpy()
     votes = np.bincount(per_ref.argmin(axis=1), minlength=c)
     mean_distance = np.where(np.isfinite(per_ref), per_ref, 1e30).mean(axis=0)
     order = np.lexsort((mean_distance, -votes))

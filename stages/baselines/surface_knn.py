@@ -33,6 +33,7 @@ from scipy.spatial import cKDTree
 
 from stages.baselines.surface import SurfaceData, check_inputs, keep_known
 from stages.baselines.uv_inpaint import nearest_known
+from stages.geometry.raycast import cpu_threads
 from stages.geometry.uvraster import interpolate
 from stages.views.features import SurfaceFeatures, surface_features
 
@@ -168,7 +169,7 @@ def _knn_mean(features: np.ndarray, texture: np.ndarray, source: np.ndarray,
     out = np.empty((len(queries), 3))
     for start in range(0, len(queries), _CHUNK):  # bounds the (chunk, k, 3) gather
         part = (queries[start:start + _CHUNK] - mean) / spread
-        _, nearest = tree.query(part, k=n)
+        _, nearest = tree.query(part, k=n, workers=cpu_threads())
         out[start:start + _CHUNK] = colours[nearest.reshape(len(part), n)].mean(axis=1)
     return out
 

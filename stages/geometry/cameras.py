@@ -94,7 +94,7 @@ class Camera:
             )
         up = np.asarray(self.up)
         up_norm = float(np.linalg.norm(up))
-        sin_angle = np.linalg.norm(np.cross(view / distance, up / max(up_norm, 1e-300)))
+        sin_angle = np.linalg.norm(_cross(view / distance, up / max(up_norm, 1e-300)))
         if up_norm == 0.0 or sin_angle < _PARALLEL_TOL:
             raise ValueError(
                 f"camera up {self.up} is parallel to the viewing direction "
@@ -110,9 +110,9 @@ class Camera:
         and +Z (backwards, away from look_at) axes in world coordinates."""
         forward = np.subtract(self.look_at, self.position)
         forward /= np.linalg.norm(forward)
-        right = np.cross(forward, self.up)
+        right = _cross(forward, self.up)
         right /= np.linalg.norm(right)
-        true_up = np.cross(right, forward)
+        true_up = _cross(right, forward)
         return np.stack([right, true_up, -forward])
 
     @property
@@ -241,3 +241,11 @@ def _as_points(points: np.ndarray) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must be (n, 3) world coordinates, got shape {p.shape}")
     return p
+
+
+def _cross(a, b) -> np.ndarray:
+    """(3,) float64 cross product of two 3-vectors: np.cross's arithmetic, without its
+    per-call overhead (a camera makes three; a completion makes tens of thousands of cameras)."""
+    a0, a1, a2 = (float(x) for x in a)
+    b0, b1, b2 = (float(x) for x in b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])

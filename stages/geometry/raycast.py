@@ -79,6 +79,12 @@ class GBuffer(NamedTuple):
         return self.sample_mask.mean(axis=2, dtype=np.float32)
 
 
+def cpu_threads() -> int:
+    """Threads a stage's own parallel work may use: OMP_NUM_THREADS, which gloss sets to a
+    run's CPU slots, else every CPU."""
+    return int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+
+
 class RayCaster:
     """Embree scene and interpolation table of one mesh; build once, render many views.
 
@@ -94,7 +100,7 @@ class RayCaster:
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be at least 1, got {threads}")
         self.mesh = mesh
-        self.threads = threads or int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
+        self.threads = threads or cpu_threads()
         self._pool: ThreadPoolExecutor | None = None
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(
