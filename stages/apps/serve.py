@@ -364,6 +364,7 @@ def create_app(
     async def lifespan(app: FastAPI):
         nonlocal loop
         loop = asyncio.get_running_loop()
+        manager.start()
         yield
         await asyncio.get_running_loop().run_in_executor(None, manager.close)
 

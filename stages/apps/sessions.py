@@ -54,6 +54,7 @@ WORKER_NOTE = "made outside a DAG run by serve_"  # pipeline/worker.py's note, o
 KEEP_JOBS = 1000  # finished jobs a server remembers (GET .../jobs/ID)
 MAX_WORKERS = 4  # warm worker processes at once (each holds its model in memory)
 IDLE_S = 60.0  # a session's queue thread ends after this long without jobs
+SPARE_IDLE_S = 2.0  # a spare worker starts once no job has run for this long
 
 
 @dataclass(frozen=True)
@@ -428,6 +429,7 @@ class SessionManager:
         self._threads: dict[str, threading.Thread] = {}
         self._workers: dict[str, Worker] = {}
         self._busy_workers: set[str] = set()  # sessions whose worker runs a job now
+        self._spare: Worker | None = None  # a started child for the next session's first job
         self._worker_free = threading.Condition()
         self._lock = threading.RLock()
         self._closing = False
@@ -652,6 +654,31 @@ class SessionManager:
             j for j in self.jobs.values() if j.session == sid and j.state in ("queued", "running")
         ]
 
+    def start(self) -> None:
+        """Keep a spare worker: a child started while the server is idle, which imports what
+        a fill needs before any session asks, and becomes the next new session's worker (so an
+        artist who fills at once after opening waits for no import). It counts against
+        `max_workers` and starts only when there is room."""
+        threading.Thread(target=self._keep_spare, name="gloss-spare", daemon=True).start()
+
+    def _keep_spare(self) -> None:
+        idle_since = time.monotonic() - SPARE_IDLE_S  # the server has just started: at once
+        with self._worker_free:
+            while not self._closing:
+                if self._busy_workers:
+                    idle_since = time.monotonic()
+                elif (self._spare is None and time.monotonic() - idle_since >= SPARE_IDLE_S
+                      and len(self._live_workers()) < self.max_workers):
+                    self._spare = Worker("gloss-serve-spare")
+                    self._spare.ready()
+                self._worker_free.wait(timeout=POLL_S)
+
+    def _live_workers(self) -> set[str]:
+        """Sessions holding a child (a busy one counts before its process starts), and the
+        spare's place."""
+        live = {s for s, w in self._workers.items() if w.process is not None}
+        return live | self._busy_workers | ({""} if self._spare is not None else set())
+
     def close(self) -> None:
         """Cancel every job and stop the worker threads (the histories are already saved)."""
         self._closing = True
@@ -660,7 +687,9 @@ class SessionManager:
             self._queues[sid].put(None)
         for thread in list(self._threads.values()):
             thread.join(timeout=10)
-        for worker in self._workers.values():
+        with self._worker_free:
+            spare, self._spare = self._spare, None
+        for worker in [*self._workers.values(), *([spare] if spare else [])]:
             worker.stop()
 
     def _work(self, sid: str) -> None:
@@ -952,15 +981,19 @@ class SessionManager:
 
     def _take_worker(self, sid: str, job: Job) -> Worker:
         """The session's worker, marked busy. At most `max_workers` children live at once: the
-        least recently used idle one is stopped to make room, else this waits for one."""
+        least recently used idle one is stopped to make room, else this waits for one. A
+        session without a child takes the spare (`start`) when there is one."""
         with self._worker_free:
             while True:
                 if job.cancel.is_set():
                     raise Cancelled
-                # a busy worker counts before its process starts (outside this lock)
-                live = {s for s, w in self._workers.items() if w.process is not None}
-                live |= self._busy_workers
-                if sid in live or len(live) < self.max_workers:
+                live = self._live_workers()
+                if sid in live:
+                    break
+                if self._spare is not None:
+                    self._workers[sid], self._spare = self._spare, None
+                    break
+                if len(live) < self.max_workers:
                     break
                 idle = [s for s in live if s not in self._busy_workers]
                 if idle:

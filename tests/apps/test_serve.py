@@ -836,6 +836,42 @@ def test_sessions_share_a_capped_number_of_worker_processes(served, monkeypatch)
         assert job["state"] == "failed" and job["error"] == "nothing to undo"
 
 
+def test_a_spare_worker_waits_for_the_next_session_and_counts_against_the_cap(
+        served, monkeypatch):
+    import stages.apps.sessions as sessions
+
+    monkeypatch.setattr(sessions, "SPARE_IDLE_S", 0.3)
+    folder, store = served
+
+    def spare_pid(manager, timeout=10.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            spare = manager._spare
+            if spare is not None and spare.process is not None:
+                return spare.process.pid
+            time.sleep(0.05)
+        return None
+
+    app = create_app(store, folder / "dag.yaml", max_workers=2)
+    manager = app.app.state.manager
+    assert manager._spare is None  # nothing starts before the server does
+    with _client(app) as client:
+        first = spare_pid(manager)
+        assert first is not None  # started with the server, before any session
+        created = client.post("/api/sessions", json={"mesh": "ball"}).json()
+        sid = created["session"]["id"]
+        assert _wait(client, sid, created["job"])["state"] == "done"
+        assert manager._workers[sid].process.pid == first  # the session took the spare
+        second = spare_pid(manager)  # another once idle: one session + the spare = the cap
+        assert second not in (None, first)
+        other = client.post("/api/sessions", json={"mesh": "ball"}).json()
+        assert _wait(client, other["session"]["id"], other["job"])["state"] == "done"
+        assert manager._workers[other["session"]["id"]].process.pid == second
+        time.sleep(1.0)  # idle, but two sessions hold the two children: no room for a spare
+        assert manager._spare is None
+    assert all(w.process is None for w in manager._workers.values())  # all stopped at close
+
+
 def _obj_text(mesh) -> str:
     """The mesh as OBJ text with its UVs."""
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
