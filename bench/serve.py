@@ -12,6 +12,7 @@ upload and its check.
 
     python bench/serve.py [--dag DAG --mesh ID | --upload FILE] [--store PATH] [--fraction 0.1]
                           [--clients 4] [--interval 0.25] [--params JSON] [--pause SECONDS]
+                          [--arrive SECONDS]
 
 Without --store the store is a fresh temporary one (with `--store`, e.g. make demo's `artifacts`,
 the session opens from its runs, and a fill it has made before is restored: `fill_computed` is
@@ -97,6 +98,13 @@ def main() -> None:
         help="seconds between the session's opening and the fill (an artist selecting faces)",
     )
     ap.add_argument(
+        "--arrive",
+        type=float,
+        default=0.0,
+        help="seconds between the server answering and the session's opening (an artist "
+        "opening the page and picking a mesh; 0: at once, the worst case)",
+    )
+    ap.add_argument(
         "--store", type=Path, help="store to serve (default: a fresh one; e.g. make demo's)"
     )
     args = ap.parse_args()
@@ -137,6 +145,7 @@ def main() -> None:
                     if server.poll() is not None:
                         raise SystemExit("gloss serve did not start") from None
                     time.sleep(0.2)
+            time.sleep(args.arrive)  # an artist opening the page
             # 1. open a session (runs or restores the DAG's mesh, model and brush)
             upload_s, session = None, {"mesh": args.mesh}
             if args.upload:
@@ -225,6 +234,7 @@ def main() -> None:
         "upload_s": round(upload_s, 2) if upload_s is not None else None,
         "faces": len(faces),
         "open_s": round(open_s, 2),
+        "arrive_s": args.arrive,
         "pause_s": args.pause,
         "first_progress_s": round(first_progress[0], 2) if first_progress else None,
         "first_batch_s": round(first_batch[0], 2) if first_batch else None,
