@@ -439,9 +439,11 @@ def create_app(
         if message.view is None:
             raise RequestError(422, "view: name the view the rectangle is drawn on (an id "
                                f"GET /api/sessions/{session.id}/views lists)", "view")
+        from stages.geometry.picking import rect_polygon
+
         view = view_of(session, message.view, 422)
         try:
-            return manager.faces_in_rect(session, view, message.rect)
+            return manager.faces_in_polygon(session, view, rect_polygon(message.rect))
         except ValueError as exc:
             raise RequestError(422, f"rect: {exc}", "rect") from None
 

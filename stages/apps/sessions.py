@@ -17,8 +17,9 @@ by side.
 
 The views a brush from a view may read (`SessionManager.views`) are found by lineage of the DAG's
 brush run: the partial textures and cameras it read, and the de-lit images (delight.delit_views)
-the back-projection of those partial textures read; `faces_in_rect` turns a rectangle on such an
-image into the faces its camera sees there (`stages.geometry.picking`).
+the back-projection of those partial textures read; `faces_in_polygon` turns a region drawn on
+such an image (a rectangle's corners or a lasso) into the faces its camera sees there
+(`stages.geometry.picking`).
 
 `SessionManager` has no web code: `emit(session_id, event)` is how it tells the server what
 happens (events are JSON-ready dicts, see `Job.event`).
@@ -35,7 +36,7 @@ import re
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -551,13 +552,14 @@ class SessionManager:
                 found[view] = SessionView(view, image, width, height)
         return found
 
-    def faces_in_rect(self, session: Session, view: SessionView,
-                      rect: list[float]) -> list[int]:
+    def faces_in_polygon(self, session: Session, view: SessionView,
+                         polygon: Sequence[Sequence[float]]) -> list[int]:
         """The faces of the session's working mesh that the camera of `view` sees inside
-        `rect` (x0, y0, x1, y1) in pixels of the view's image; ValueError for a rectangle off
-        the image or one that sees no face, saying what to do."""
+        `polygon` ((n, 2) points (x, y) in pixels of the view's image: a rectangle's corners or
+        a lasso); ValueError for an outline off the image or one that sees no face, saying
+        what to do."""
         from stages.apps.artifacts import read_camera
-        from stages.geometry.picking import faces_in_rect
+        from stages.geometry.picking import faces_in_polygon
         from stages.geometry.raycast import RayCaster
         from stages.io.mesh_artifact import load_prepared
 
@@ -565,12 +567,12 @@ class SessionManager:
         cameras, _ = self._input(brush, "cameras")
         mesh = load_prepared(self.store.output_path(
             session.base_outputs[session.base.mesh]["mesh"])).mesh
-        faces = faces_in_rect(mesh, read_camera(cameras, view.id), RayCaster(mesh), rect,
-                              (view.width, view.height))
+        faces = faces_in_polygon(mesh, read_camera(cameras, view.id), RayCaster(mesh), polygon,
+                                 (view.width, view.height))
         if not len(faces):
             raise ValueError(
-                f"view {view.id} sees no face of the mesh inside the rectangle "
-                f"{[round(float(v), 1) for v in rect]}: drag it over the object"
+                f"view {view.id} sees no face of the mesh there, only background: draw the "
+                "region over the object"
             )
         return [int(f) for f in faces]
 
