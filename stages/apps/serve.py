@@ -22,8 +22,9 @@ HTTP (JSON bodies; errors are {"error": message, "field": dotted name or null}):
     POST   /api/sessions/{id}/brush             {"name": NAME, "faces": [int], "view": ID?,
                                                  "source": "view" | "texture"}, or
                                                 {"name": NAME, "view": ID, "rect": [x0, y0, x1,
-                                                 y1]}: the faces the view sees in a rectangle
-                                                 of its image
+                                                 y1]} or "lasso": [[x, y], ...]: the faces the
+                                                 view sees in a rectangle or an outline on
+                                                 its image
     GET    /api/sessions/{id}/views             the views a brush from a view may read
     GET    /api/sessions/{id}/views/{view}/image.png   a view's de-lit image (16-bit sRGB)
     POST   /api/sessions/{id}/export            {"formats": ["glb" | "usdz"]}
@@ -73,6 +74,7 @@ MAX_BODY = 4 * 2**20  # bytes of one request body or WebSocket message
 MAX_UPLOAD = 64 * 2**20  # bytes of one uploaded mesh (POST /api/uploads)
 UPLOADS = "/api/uploads"
 MAX_FACES = 2_000_000  # face indices of one selection
+MAX_LASSO = 4096  # points of one lasso on a view image (the page thins a longer one)
 NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,39}$"
 FILE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 FILL_PATH_PARAMS = {"faces", "uv_mask", "vgg_weights"}  # chosen by the server, never a client
@@ -85,8 +87,11 @@ class _Request(BaseModel):
 
 
 Faces = Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1, max_length=MAX_FACES)]
-Rect = Annotated[
-    list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=4, max_length=4)
+Number = Annotated[float, Field(allow_inf_nan=False)]
+Rect = Annotated[list[Number], Field(min_length=4, max_length=4)]
+Lasso = Annotated[
+    list[Annotated[list[Number], Field(min_length=2, max_length=2)]],
+    Field(min_length=3, max_length=MAX_LASSO),
 ]
 
 
@@ -109,6 +114,9 @@ class Brush(_Request):
     rect: Rect | None = Field(
         None, description="or [x0, y0, x1, y1] in pixels of the view's image: the faces its "
         "camera sees there")
+    lasso: Lasso | None = Field(
+        None, description="or [[x, y], ...] (3 to 4096 points) in pixels of the view's image, "
+        "a closed outline: the faces its camera sees inside")
     source: Literal["view", "texture"] = Field(
         "view", description="the faces as a view sees them, or in the session's current texture")
     view: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
@@ -404,7 +412,7 @@ def create_app(
         session = session_of(sid)
         if isinstance(message, Cancel):
             raise AssertionError("cancel is not queued")
-        request = message.model_dump(exclude={"type", "rect"})
+        request = message.model_dump(exclude={"type", "rect", "lasso"})
         if isinstance(message, Brush):
             request["faces"] = brush_faces(session, message)
         if isinstance(message, Fill | Brush):
@@ -423,29 +431,35 @@ def create_app(
         return manager.submit(sid, message.type, request)
 
     def brush_faces(session: Session, message: Brush) -> list[int]:
-        """A brush's faces: those it lists, or those its view's camera sees inside its
-        rectangle (ray cast over the rectangle's pixels)."""
-        if message.faces is not None and message.rect is not None:
-            raise RequestError(422, "rect: give faces or a rectangle on a view image, not both",
-                               "rect")
+        """A brush's faces: those it lists, or those its view's camera sees inside the region
+        it draws on the view's image (a rectangle or a lasso; ray cast over its pixels)."""
+        regions = [name for name in ("rect", "lasso") if getattr(message, name) is not None]
+        given = ["faces"] * (message.faces is not None) + regions
+        if len(given) > 1:
+            both = " and ".join(given)
+            raise RequestError(422, f"{given[-1]}: give one of faces, rect (a rectangle on a "
+                               f"view image) or lasso (an outline on it), not {both}", given[-1])
         if message.faces is not None:
             return message.faces
-        if message.rect is None:
+        if not regions:
             raise RequestError(422, "faces: give faces (face indices of mesh.json), or view "
-                               "and rect (a rectangle on that view's image)", "faces")
+                               "and rect (a rectangle on that view's image) or lasso (an "
+                               "outline on it)", "faces")
+        region = regions[0]
         if message.source == "texture":
-            raise RequestError(422, "rect: a rectangle is drawn on a view image; a brush from "
-                               "the current texture takes faces", "rect")
+            raise RequestError(422, f"{region}: a region is drawn on a view image; a brush "
+                               "from the current texture takes faces", region)
         if message.view is None:
-            raise RequestError(422, "view: name the view the rectangle is drawn on (an id "
+            raise RequestError(422, f"view: name the view the {region} is drawn on (an id "
                                f"GET /api/sessions/{session.id}/views lists)", "view")
         from stages.geometry.picking import rect_polygon
 
         view = view_of(session, message.view, 422)
         try:
-            return manager.faces_in_polygon(session, view, rect_polygon(message.rect))
+            polygon = rect_polygon(message.rect) if region == "rect" else message.lasso
+            return manager.faces_in_polygon(session, view, polygon)
         except ValueError as exc:
-            raise RequestError(422, f"rect: {exc}", "rect") from None
+            raise RequestError(422, f"{region}: {exc}", region) from None
 
     def view_of(session: Session, view: str, status: int) -> SessionView:
         """A view of the session with its image, or a RequestError naming the field."""
@@ -550,7 +564,8 @@ def create_app(
 
     @app.post("/api/sessions/{sid}/brush")
     def brush(sid: str, body: Brush) -> JSONResponse:
-        """A plain function: a rectangle is ray cast in FastAPI's thread pool, not the loop."""
+        """A plain function: a rectangle or lasso is ray cast in FastAPI's thread pool, not the
+        loop."""
         return _job_reply(operation(sid, body))
 
     @app.post("/api/sessions/{sid}/export")
@@ -600,7 +615,7 @@ def create_app(
     @app.get("/api/sessions/{sid}/views")
     def views(sid: str) -> dict:
         """The back-projected views of the session's mesh a brush from a view may read, with
-        the size of their images (the pixels a brush's rect is in)."""
+        the size of their images (the pixels a brush's rect or lasso is in)."""
         session = session_of(sid)
         try:
             found = manager.views(session)
@@ -672,7 +687,7 @@ def create_app(
                 if sending in done:
                     await websocket.send_json(sending.result())
                     sending = asyncio.ensure_future(q.get())
-                if receiving in done:  # answered in a thread: a brush's rect is ray cast
+                if receiving in done:  # answered in a thread: a brush's region is ray cast
                     reply = await asyncio.get_running_loop().run_in_executor(
                         None, _ws_reply, sid, receiving.result())
                     await websocket.send_json(reply)

@@ -149,16 +149,36 @@ def test_a_brush_from_a_region_of_the_current_texture_samples_that_texture(sessi
     assert refused.status_code == 422 and "reads no view" in refused.json()["error"]
 
 
-def _faces_seen(app, sid, rect):
-    """The faces the test view's camera (tests/apps/upstream.py's, 192 px) sees at the pixels
-    image[y0:y1, x0:x1] of a whole-pixel rectangle, from the geometry buffer of the view."""
+def _face_ids(app, sid):
+    """(192, 192) int: the face the test view's camera (tests/apps/upstream.py's, 192 px) sees
+    at each pixel of its image, -1 for background, from the geometry buffer of the view."""
     from stages.geometry.sampling import sample_global_cameras
 
     mesh = _prepared_mesh(app, sid)
     camera = sample_global_cameras(1, np.random.default_rng(0), resolution=192)[0]
-    x0, y0, x1, y1 = (int(v) for v in rect)
-    seen = np.unique(render_gbuffer(mesh, camera, RayCaster(mesh)).face_id[y0:y1, x0:x1])
+    return render_gbuffer(mesh, camera, RayCaster(mesh)).face_id
+
+
+def _faces_seen(app, sid, region):
+    """The faces the test view sees at the pixels image[y0:y1, x0:x1] of a whole-pixel
+    rectangle, or at those of a (192, 192) bool mask."""
+    ids = _face_ids(app, sid)
+    if not isinstance(region, np.ndarray):
+        x0, y0, x1, y1 = (int(v) for v in region)
+        region = np.s_[y0:y1, x0:x1]
+    seen = np.unique(ids[region])
     return seen[seen >= 0]
+
+
+def _diamond(cx, cy, r, n):
+    """n points (x, y) around the outline |x - cx| + |y - cy| = r, and the (192, 192) mask of
+    the pixel centres inside it."""
+    t = np.linspace(0.0, 4.0, n, endpoint=False)
+    side, f = np.floor(t).astype(int), (t - np.floor(t))[:, None]
+    corners = np.array([(cx, cy - r), (cx + r, cy), (cx, cy + r), (cx - r, cy)])
+    points = corners[side] + f * (corners[(side + 1) % 4] - corners[side])
+    rows, cols = np.mgrid[0:192, 0:192] + 0.5
+    return points.tolist(), np.abs(cols - cx) + np.abs(rows - cy) < r
 
 
 def test_a_brush_from_a_rectangle_on_a_view_image_has_the_faces_it_sees(session):
@@ -183,6 +203,34 @@ def test_a_brush_from_a_rectangle_on_a_view_image_has_the_faces_it_sees(session)
     brush = load_brush(manager.store.output_path(step.outputs["brush"]))
     assert brush.source == "view" and brush.info["faces"] == len(expected)
     assert "boxed" in client.get(f"/api/sessions/{sid}").json()["session"]["brushes"]
+
+
+def test_a_brush_from_a_lasso_on_a_view_image_has_the_faces_it_sees(session):
+    """A lasso (a diamond of 4096 points, the most a lasso may have) gives the faces the view
+    sees inside it, not those of its bounding box; one that crosses itself (a bow tie) is taken
+    too; one point more is refused naming the field."""
+    sid, _, _, app, client = session
+    lasso, inside = _diamond(95.3, 85.2, 36.1, 4096)  # no pixel centre on its edges
+    refused = client.post(f"/api/sessions/{sid}/brush",
+                          json={"name": "long", "view": VIEW, "lasso": lasso + lasso[:1]})
+    assert refused.status_code == 422 and refused.json()["field"] == "lasso", refused.text
+    assert "at most 4096 items" in refused.json()["error"]
+    reply = client.post(f"/api/sessions/{sid}/brush",
+                        json={"name": "lassoed", "view": VIEW, "lasso": lasso})
+    assert reply.status_code == 202, reply.text
+    job = _wait(client, sid, reply.json()["job"])
+    assert job["state"] == "done" and job["result"]["brush"] == "lassoed", job
+    step = app.app.state.manager.get(sid).brushes["lassoed"]
+    faces = np.loadtxt(step.params["faces"], dtype=np.int64, ndmin=1)
+    expected = _faces_seen(app, sid, inside)
+    assert len(expected) > 20 and np.array_equal(faces, expected)
+    box = _faces_seen(app, sid, [59, 49, 132, 122])  # the diamond's bounding box
+    assert len(set(box) - set(faces)) > 10
+    bow = [[60, 50], [130, 120], [130, 50], [60, 120]]
+    reply = client.post(f"/api/sessions/{sid}/brush",
+                        json={"name": "bow", "view": VIEW, "lasso": bow})
+    assert reply.status_code == 202, reply.text
+    assert _wait(client, sid, reply.json()["job"])["state"] == "done"
 
 
 def test_fill_changes_the_selection_only_and_undo_restores_it(session):
@@ -371,7 +419,31 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
                 ({"view": VIEW, "rect": [60, 50, 130, 120], "faces": [1]}, 422, "rect"),
                 ({"view": VIEW}, 422, "faces"),
                 ({"rect": [60, 50, 130, 120], "source": "texture"}, 422, "rect"),
+                ({"view": VIEW, "lasso": [[60, 50], [130, 120]]}, 422, "lasso"),  # 2 points
+                ({"view": VIEW, "lasso": []}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[60, 50], [130], [60, 120]]}, 422, "lasso.1"),
+                ({"view": VIEW, "lasso": [[60, 50], [130, 9, 1], [60, 120]]}, 422, "lasso.1"),
+                ({"view": VIEW, "lasso": [[60, 50], ["a", 9], [60, 120]]}, 422, "lasso.1.0"),
+                ({"view": VIEW, "lasso": "60,50 130,120 60,120"}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[60, 50], [300, 120], [60, 120]]}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[60, 50], [-1, 120], [60, 120]]}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[60, 50], [90, 80], [120, 110]]}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[0, 0], [5, 0], [0, 5]]}, 422, "lasso"),  # background
+                ({"lasso": [[60, 50], [130, 120], [60, 120]]}, 422, "view"),
+                ({"view": "view-9999", "lasso": [[60, 50], [130, 120], [60, 120]]}, 422, "view"),
+                ({"view": VIEW, "lasso": [[60, 50], [130, 120], [60, 120]],
+                  "rect": [60, 50, 130, 120]}, 422, "lasso"),
+                ({"view": VIEW, "lasso": [[60, 50], [130, 120], [60, 120]], "faces": [1]}, 422,
+                 "lasso"),
+                ({"lasso": [[60, 50], [130, 120], [60, 120]], "source": "texture"}, 422,
+                 "lasso"),
             ]
+        ),
+        *(  # NaN and Infinity, which Python's JSON reader takes
+            ("post", f"/api/sessions/{sid}/brush", {"content": '{"name": "r", "view": "'
+             f'{VIEW}", "lasso": [[60, 50], {point}, [60, 120]]}}', "headers": JSON}, 422, field)
+            for point, field in [("[NaN, 9]", "lasso.1.0"), ("[130, Infinity]", "lasso.1.1"),
+                                 ("[130, -Infinity]", "lasso.1.1")]
         ),
         ("get", f"/api/sessions/{sid}/views/view-9999/image.png", {}, 404, "view"),
         ("get", f"/api/sessions/{sid}/views/..%2F..%2Fpins.json/image.png", {}, 404, None),
@@ -384,11 +456,24 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
             assert reply.status_code == status, (url, kwargs, reply.text)
             body = reply.json()
             assert body["error"] and body["field"] == field, (url, body)
-        for rect, says in [([0, 0, 5, 5], "sees no face of the mesh"),
-                           ([0, 0, 500, 10], "inside the 192 x 192 image")]:
+        for region, says in [
+            ({"rect": [0, 0, 5, 5]}, "sees no face of the mesh"),
+            ({"rect": [0, 0, 500, 10]}, "not inside the 192 x 192 image"),
+            ({"lasso": [[0, 0], [5, 0], [0, 5]]}, "sees no face of the mesh"),
+            ({"lasso": [[60, 50], [300, 120], [60, 120]]},
+             "point 1 (300, 120) of the outline is not inside the 192 x 192 image"),
+            ({"lasso": [[60, 50], [90, 80], [120, 110]]}, "holds no pixel centre"),
+            ({"lasso": [[60, 50], [130, 120]]}, "at least 3 items"),
+            ({"lasso": [[60, 50], [130, 120], [60, 120]], "rect": [60, 50, 130, 120]},
+             "not rect and lasso"),
+        ]:
             reply = client.post(f"/api/sessions/{sid}/brush",
-                                json={"name": "r", "view": VIEW, "rect": rect})
+                                json={"name": "r", "view": VIEW, **region})
             assert says in reply.json()["error"], reply.json()
+        nan = json.dumps({"name": "r", "view": VIEW, "lasso": [[60, 50], [float("nan"), 9],
+                                                               [60, 120]]})  # NaN, unquoted
+        reply = client.post(f"/api/sessions/{sid}/brush", content=nan, headers=JSON)
+        assert "finite number" in reply.json()["error"], reply.json()
         with _ws(client, "/api/sessions/0123456789abcdef0123456789abcdef/events") as ws:
             reply = ws.receive_json()
             assert reply["type"] == "error" and reply["field"] == "session", reply
@@ -406,6 +491,9 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
                 (json.dumps({"type": "brush", "name": "r", "view": VIEW, "rect": [0, 0, 5, 5]}),
                  "rect"),
                 (json.dumps({"type": "brush", "name": "r", "rect": [1, 2, 3]}), "brush.rect"),
+                (json.dumps({"type": "brush", "name": "r", "view": VIEW,
+                             "lasso": [[0, 0], [5, 0], [0, 5]]}), "lasso"),
+                (json.dumps({"type": "brush", "name": "r", "lasso": [[1, 2]]}), "brush.lasso"),
                 ("x" * 5000, None),
             ]:
                 ws.send_text(text)
@@ -450,7 +538,8 @@ def test_malformed_and_hostile_requests_get_a_clear_4xx(served, session):
 
 
 OPS = ("fill", "brush", "export", "undo", "redo", "cancel")
-KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "rect", "x")
+KEYS = ("faces", "type", "params", "brush", "mesh", "job", "formats", "name", "view", "rect",
+        "lasso", "x")
 
 
 def _random_json(rng, depth):
