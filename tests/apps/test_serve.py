@@ -745,14 +745,16 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
         browser.quit()
 
 
-def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, session):
+def test_the_page_makes_references_from_a_rectangle_and_a_lasso_on_a_view_image(served, session):
     """In chromium: drag a rectangle on the view image, make a reference from it (its faces are
-    those the view sees there), paint faces, fill them with it; the texture changes."""
+    those the view sees there), paint faces, fill them with it; the texture changes. Then draw
+    a lasso (a diamond) and make a reference from it: its faces are those the view sees inside
+    the diamond, not in its bounding box."""
     import httpx
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
-    from selenium.webdriver.support.ui import WebDriverWait
+    from selenium.webdriver.support.ui import Select, WebDriverWait
 
     folder, store = served
     sid, _, _, app, _ = session
@@ -769,11 +771,11 @@ def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, ses
                 f"document.getElementById('params').value = '{json.dumps(FAST)}';")
             # a drag of 80 x 60 px of the page about the image's centre: in pixels of the 192 px
             # image, 80 and 60 times 192 over the width it is shown at
-            image = browser.find_element(By.ID, "viewrect")
+            image = browser.find_element(By.ID, "viewregion")
             browser.execute_script("arguments[0].scrollIntoView({block: 'center'});", image)
             (ActionChains(browser).move_to_element_with_offset(image, -40, -30).click_and_hold()
              .move_by_offset(40, 30).move_by_offset(40, 30).release().perform())
-            shown = browser.find_element(By.ID, "rect").text
+            shown = browser.find_element(By.ID, "region").text
             rect = [int(v) for v in shown.split(" (")[0].split(", ")]
             scale = 192 / browser.execute_script("return arguments[0].clientWidth;", image)
             assert abs(rect[2] - rect[0] - 80 * scale) <= 3, (shown, scale)
@@ -781,11 +783,11 @@ def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, ses
             assert abs((rect[0] + rect[2]) / 2 - 96) <= 3, shown  # about the centre
             browser.find_element(By.ID, "refname").clear()
             browser.find_element(By.ID, "refname").send_keys("boxed_page")
-            browser.find_element(By.ID, "rectref").click()
+            browser.find_element(By.ID, "regionref").click()
             wait.until(lambda d: d.find_element(By.ID, "brush").get_attribute("value")
                        == "boxed_page" or "failed" in status(d) or "error" in status(d))
             assert "brush done" in status(browser), status(browser) + "".join(printed)
-            assert browser.find_element(By.ID, "rect").text == "no rectangle"
+            assert browser.find_element(By.ID, "region").text == "no region"
             canvas = browser.find_element(By.CSS_SELECTOR, "#view canvas")
             browser.execute_script("document.getElementById('radius').value = '0.05';")
             (ActionChains(browser).key_down(Keys.SHIFT).move_to_element_with_offset(canvas, 0, 0)
@@ -797,6 +799,25 @@ def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, ses
             assert "fill done" in status(browser), status(browser) + "".join(printed)
             state = httpx.get(f"{base}/api/sessions/{sid}").json()["session"]
             after = httpx.get(f"{base}/api/sessions/{sid}/texture.png").content
+            # a lasso: a diamond of half-diagonal 40 px of the page about the image's centre,
+            # drawn in 4 x 10 moves of the pointer
+            Select(browser.find_element(By.ID, "regionmode")).select_by_value("lasso")
+            assert browser.find_element(By.ID, "region").text == "no region"
+            draw = (ActionChains(browser, duration=20)
+                    .move_to_element_with_offset(image, 0, -40).click_and_hold())
+            for dx, dy in [(4, 4), (-4, 4), (-4, -4), (4, -4)]:
+                for _ in range(10):
+                    draw = draw.move_by_offset(dx, dy)
+            draw.release().perform()
+            shown = browser.find_element(By.ID, "region").text
+            assert shown.startswith("lasso of ") and int(shown.split()[2]) >= 30, shown
+            browser.find_element(By.ID, "refname").clear()
+            browser.find_element(By.ID, "refname").send_keys("lassoed_page")
+            browser.find_element(By.ID, "regionref").click()
+            wait.until(lambda d: d.find_element(By.ID, "brush").get_attribute("value")
+                       == "lassoed_page" or "failed" in status(d) or "error" in status(d))
+            assert "brush done" in status(browser), status(browser) + "".join(printed)
+            assert browser.find_element(By.ID, "region").text == "no region"
     finally:
         browser.quit()
     assert state["history"][-1]["brush"] == "boxed_page"
@@ -809,6 +830,16 @@ def test_the_page_makes_a_reference_from_a_rectangle_on_a_view_image(served, ses
     inner = _faces_seen(app, sid, [rect[0] + 1, rect[1] + 1, rect[2] - 1, rect[3] - 1])
     outer = _faces_seen(app, sid, [rect[0] - 1, rect[1] - 1, rect[2] + 1, rect[3] + 1])
     assert set(inner) <= set(faces) <= set(outer) and len(inner) > 20
+    # the lasso's faces: those the view sees inside the diamond (32 px of the image from the
+    # centre when shown at 240 px), give or take 3 px, and not the corners of its bounding box
+    lassoed = np.loadtxt(store / saved["brushes"]["lassoed_page"]["params"]["faces"],
+                         dtype=np.int64, ndmin=1)
+    r = 40 * scale
+    inner = _faces_seen(app, sid, _diamond(96, 96, r - 3, 4)[1])
+    outer = _faces_seen(app, sid, _diamond(96, 96, r + 3, 4)[1])
+    box = _faces_seen(app, sid, [96 - r, 96 - r, 96 + r, 96 + r])
+    assert set(inner) <= set(lassoed) <= set(outer) and len(inner) > 20
+    assert len(set(box) - set(outer)) > 10
 
 
 def test_the_page_fills_a_tenth_of_the_fish_from_a_reference_it_picked(tmp_path, monkeypatch):

@@ -1,5 +1,6 @@
 // The page of `gloss serve`: a session's mesh with its current texture, face selection by
-// painting, a rectangle on a view image for a reference, and the session's operations over its
+// painting, a rectangle or a lasso on a view image for a reference, and the session's operations
+// over its
 // WebSocket. three.js comes from npm (make setup).
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -171,8 +172,11 @@ function paint(e) {
   showSelection();
 }
 
-// --- a reference from a rectangle on a view image ---------------------------------------------
-let rect = null;  // [x0, y0, x1, y1] in pixels of the view image, as the brush request takes it
+// --- a reference from a region of a view image: a rectangle or a lasso -----------------------
+const MAX_LASSO = 4096;  // points of a lasso the server takes: a longer outline is thinned
+// {rect: [x0, y0, x1, y1]} or {lasso: [[x, y], ...]} in pixels of the view image, as the brush
+// request takes them; null before a drag
+let region = null;
 let dragFrom = null;  // where a drag started, in pixels of the image
 
 async function loadViews() {
@@ -180,7 +184,7 @@ async function loadViews() {
   try {
     ({ views } = await api("GET", `/api/sessions/${sid}/views`));
   } catch (e) {
-    status(`no rectangle on a view: ${e.message}`);
+    status(`no region on a view: ${e.message}`);
   }
   $("viewpanel").style.display = views.length ? "" : "none";
   $("views").innerHTML = views.map(
@@ -190,11 +194,11 @@ async function loadViews() {
 
 function showView() {
   const image = $("viewimage"), view = $("views").value;
-  setRect(null);
+  setRegion(null);
   image.onload = () => {
-    $("viewrect").width = image.clientWidth;
-    $("viewrect").height = image.clientHeight;
-    drawRect();
+    $("viewregion").width = image.clientWidth;
+    $("viewregion").height = image.clientHeight;
+    drawRegion();
     document.body.dataset.view = view;  // the image is shown (tests wait for it)
   };
   image.src = withToken(`/api/sessions/${sid}/views/${view}/image.png`);
@@ -202,42 +206,66 @@ function showView() {
 
 function imagePixel(e) {  // the pointer in pixels of the image, inside it
   const image = $("viewimage"), scale = image.naturalWidth / image.clientWidth;
-  const box = $("viewrect").getBoundingClientRect();
+  const box = $("viewregion").getBoundingClientRect();
   return [Math.min(Math.max((e.clientX - box.left) * scale, 0), image.naturalWidth),
           Math.min(Math.max((e.clientY - box.top) * scale, 0), image.naturalHeight)];
 }
 
-function setRect(value) {
-  rect = value;
-  $("rect").textContent = rect ? `${rect.map(Math.round).join(", ")} (x0, y0, x1, y1)`
-                               : "no rectangle";
+function setRegion(value) {
+  region = value;
+  $("region").textContent = !region ? "no region"
+    : region.rect ? `${region.rect.map(Math.round).join(", ")} (x0, y0, x1, y1)`
+    : `lasso of ${region.lasso.length} points`;
 }
 
-function drawRect() {
-  const canvas = $("viewrect"), context = canvas.getContext("2d");
+function drawRegion() {  // filled by the even-odd rule, as the server picks the lasso's pixels
+  const canvas = $("viewregion"), context = canvas.getContext("2d");
   context.clearRect(0, 0, canvas.width, canvas.height);
-  if (!rect) return;
+  if (!region) return;
   const scale = canvas.width / $("viewimage").naturalWidth;
-  const [x0, y0, x1, y1] = rect.map((v) => v * scale);
+  context.beginPath();
+  if (region.rect) {
+    const [x0, y0, x1, y1] = region.rect.map((v) => v * scale);
+    context.rect(x0, y0, x1 - x0, y1 - y0);
+  } else {
+    region.lasso.forEach(([x, y], i) => context[i ? "lineTo" : "moveTo"](x * scale, y * scale));
+    context.closePath();
+  }
   context.fillStyle = "rgba(255, 48, 48, 0.25)";
   context.strokeStyle = "#ff3030";
   context.lineWidth = 2;
-  context.fillRect(x0, y0, x1 - x0, y1 - y0);
-  context.strokeRect(x0, y0, x1 - x0, y1 - y0);
+  context.fill("evenodd");
+  context.stroke();
 }
 
-$("viewrect").addEventListener("pointerdown", (e) => {
+$("viewregion").addEventListener("pointerdown", (e) => {
   dragFrom = imagePixel(e);
-  $("viewrect").setPointerCapture(e.pointerId);
+  if ($("regionmode").value === "lasso") setRegion({ lasso: [dragFrom] });
+  $("viewregion").setPointerCapture(e.pointerId);
 });
-$("viewrect").addEventListener("pointermove", (e) => {
+$("viewregion").addEventListener("pointermove", (e) => {
   if (!dragFrom) return;
   const [x, y] = imagePixel(e), [x0, y0] = dragFrom;
-  setRect([Math.min(x, x0), Math.min(y, y0), Math.max(x, x0), Math.max(y, y0)]);
-  drawRect();
+  if (region && region.lasso) {  // a point a pixel of the image or more from the last one
+    const [px, py] = region.lasso[region.lasso.length - 1];
+    if (Math.hypot(x - px, y - py) < 1) return;
+    const lasso = [...region.lasso, [x, y]];
+    setRegion({ lasso: lasso.length > MAX_LASSO ? lasso.filter((_, i) => i % 2 === 0) : lasso });
+  } else {
+    setRegion({ rect: [Math.min(x, x0), Math.min(y, y0), Math.max(x, x0), Math.max(y, y0)] });
+  }
+  drawRegion();
 });
-$("viewrect").addEventListener("pointerup", () => { dragFrom = null; });
+$("viewregion").addEventListener("pointerup", () => {
+  dragFrom = null;
+  if (region && region.lasso && region.lasso.length < 3) {
+    setRegion(null);
+    drawRegion();
+    status("a lasso needs 3 points or more: drag a longer outline");
+  }
+});
 $("views").onchange = showView;
+$("regionmode").onchange = () => { setRegion(null); drawRegion(); };
 
 // --- the session --------------------------------------------------------------------------------
 function connect() {
@@ -264,8 +292,8 @@ function connect() {
     if (event.type === "done" && event.kind === "brush") {
       selected.clear();
       showSelection();
-      setRect(null);
-      drawRect();
+      setRegion(null);
+      drawRegion();
     }
     if (event.type === "done" && event.kind === "export") {
       const name = `${meshName}.glb`;
@@ -312,9 +340,9 @@ $("reference").onclick = () => {
   send({ type: "brush", name: $("refname").value, faces: [...selected],
          source: $("refsource").value });
 };
-$("rectref").onclick = () => {
-  if (!rect) return status("drag a rectangle on the view image first");
-  send({ type: "brush", name: $("refname").value, view: $("views").value, rect });
+$("regionref").onclick = () => {
+  if (!region) return status("drag a rectangle or a lasso on the view image first");
+  send({ type: "brush", name: $("refname").value, view: $("views").value, ...region });
 };
 $("undo").onclick = () => send({ type: "undo" });
 $("redo").onclick = () => send({ type: "redo" });
