@@ -4,9 +4,11 @@
 
 Installs and enables the add-on zip, then, through its operators only: connects, opens a session
 of the mesh, makes a reference brush from the reference faces, fills the fill faces with it,
-undoes and redoes; then sends a UV sphere of its own (an upload) and fills 20 of its faces.
-After each step it records the bytes of the image on the object's material
-(the packed PNG), and writes them with the session id to the spec's "out" folder."""
+undoes and redoes; loads the view image, sets a rectangle on it, makes a reference from the
+view region and fills the region fill faces with it; then sends a UV sphere of its own (an
+upload) and fills 20 of its faces. After each step it records the bytes of the image on the
+object's material (the packed PNG), and writes them with the session id to the spec's "out"
+folder."""
 
 import hashlib
 import json
@@ -62,6 +64,18 @@ record["redone"] = material_image(obj)
 # a reference from the filled faces in the current texture
 settings.reference_source, settings.brush_name = "texture", "retexture"
 check(bpy.ops.gloss.reference(wait=True))
+# a reference from a rectangle on the view image, and a fill with it
+check(bpy.ops.gloss.load_view())
+image = bpy.data.images[settings.view_image]
+record["view_image"] = {"view": settings.region_view, "size": list(image.size),
+                        "sha256": hashlib.sha256(image.packed_file.data).hexdigest()}
+check(bpy.ops.gloss.view_rect(**dict(zip(("x0", "y0", "x1", "y1"), spec["rect"], strict=True))))
+record["rect"] = list(settings.rect)
+settings.brush_name = "boxed"
+check(bpy.ops.gloss.region_reference(wait=True))
+select(obj, spec["region_fill_faces"])
+check(bpy.ops.gloss.fill(wait=True))
+record["region_filled"] = material_image(obj)
 # an object of one's own: sent (uploaded), its session opened, a fill on it
 bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8)
 mine = bpy.context.active_object

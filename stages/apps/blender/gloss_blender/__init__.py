@@ -2,10 +2,10 @@
 
 Connect to the server, open a session of one of its DAG's meshes or send the active object
 (uploaded; the mesh comes back in as an object whose faces are the server's face indices),
-select faces in Edit Mode, optionally make a reference brush from selected faces the test view
-sees, and fill the selection: progress shows
-in the panel, and the returned texture goes on the object's material. Undo and redo step
-through the session's history, which lives in the server's store.
+select faces in Edit Mode, optionally make a reference brush from selected faces as a view sees
+them or from a rectangle dragged on a view image (loaded into an Image Editor), and fill the
+selection: progress shows in the panel, and the returned texture goes on the object's material.
+Undo and redo step through the session's history, which lives in the server's store.
 
 Built by `gloss blender-addon --out gloss_blender.zip`; install it with Edit > Preferences >
 Add-ons > Install. Blender 3.4 or newer.
@@ -19,6 +19,7 @@ import tempfile
 import bpy
 
 from .client import Client, ServerError, progress_text
+from .imagespace import drag_rect, pixel_to_view, view_to_pixel
 
 bl_info = {
     "name": "GLOSS texturing",
@@ -32,6 +33,10 @@ bl_info = {
 
 TEXTURE_NODE = "gloss_texture"
 _MESHES: list[str] = []  # the connected server's mesh ids (the enum's items)
+# the session's views with images, as enum items (id, "id (w x h)", tip); kept here, since
+# Blender needs the strings of dynamic enum items to outlive the items callback
+_VIEWS: list[tuple[str, str, str]] = []
+_DRAW: list = []  # the Image Editor draw handler of the rectangle, while registered
 
 
 # --- scene state --------------------------------------------------------------------------
@@ -39,6 +44,10 @@ def _mesh_items(self, context):
     return [(m, m, f"mesh {m} of the server's DAG") for m in _MESHES] or [
         ("", "(connect first)", "")
     ]
+
+
+def _view_items(self, context):
+    return _VIEWS or [("", "(no view image)", "open a session of a DAG with de-lit views")]
 
 
 class GlossSettings(bpy.types.PropertyGroup):
@@ -59,6 +68,14 @@ class GlossSettings(bpy.types.PropertyGroup):
         name="From", default="view",
         items=[("view", "View", "the selected faces as the view sees them"),
                ("texture", "Texture", "the selected faces in the session's current texture")])
+    region_view: bpy.props.EnumProperty(name="View image", items=_view_items,
+                                        description="view whose image the rectangle is drawn "
+                                        "on (a view the DAG back-projected)")
+    view_image: bpy.props.StringProperty(name="Image", default="",
+                                         description="the loaded view image's datablock")
+    rect: bpy.props.FloatVectorProperty(name="Rectangle", size=4, default=(0, 0, 0, 0),
+                                        description="x0, y0, x1, y1 in pixels of the view "
+                                        "image, y down from its top (Drag rectangle sets it)")
     params: bpy.props.StringProperty(name="Parameters", default="{}",
                                      description='other fill parameters as JSON, e.g. '
                                      '{"steps": 10} (the fill stage\'s)')
@@ -117,10 +134,10 @@ def build_object(context, name: str, data: dict):
     return obj
 
 
-def apply_texture(obj, png: bytes):
-    """Put the PNG on the object's GLOSS image node, packed into the .blend."""
-    node = obj.active_material.node_tree.nodes[TEXTURE_NODE]
-    name = f"{obj.name}_albedo"
+def _load_png(png: bytes, name: str):
+    """A Blender image `name` (sRGB) of the PNG bytes, packed into the .blend; one of that name
+    before is replaced (its users now use the new one)."""
+    name = name[:63]  # the longest name Blender keeps
     fd, path = tempfile.mkstemp(suffix=".png", prefix="gloss_")
     with os.fdopen(fd, "wb") as f:
         f.write(png)
@@ -133,9 +150,15 @@ def apply_texture(obj, png: bytes):
             old.user_remap(image)
             bpy.data.images.remove(old)
         image.name = name
-        node.image = image
     finally:
         os.remove(path)
+    return image
+
+
+def apply_texture(obj, png: bytes):
+    """Put the PNG on the object's GLOSS image node, packed into the .blend."""
+    image = _load_png(png, f"{obj.name}_albedo")
+    obj.active_material.node_tree.nodes[TEXTURE_NODE].image = image
     return image
 
 
@@ -157,6 +180,54 @@ def _fill_params(text: str) -> dict:
     if not isinstance(params, dict):
         raise ServerError('Parameters must be a JSON object, e.g. {"steps": 10}')
     return params
+
+
+def _list_views(context, client: Client, sid: str) -> None:
+    """The session's views with images as the View image choices (none where the DAG has no
+    de-lit views: a reference is then made from faces only)."""
+    try:
+        views = client.views(sid)
+    except ServerError as exc:
+        if exc.status != 409:
+            raise
+        views = []
+    _VIEWS[:] = [(v["id"], f"{v['id']} ({v['width']} x {v['height']})",
+                  f"view {v['id']}: its de-lit image, {v['width']} x {v['height']} px")
+                 for v in views]
+    s = _settings(context)
+    if _VIEWS:
+        s.region_view = _VIEWS[0][0]
+    s.view_image, s.rect = "", (0, 0, 0, 0)
+
+
+def _view_image(context):
+    """The loaded view image (a Blender image), or ServerError saying to load it."""
+    image = bpy.data.images.get(_settings(context).view_image)
+    if image is None:
+        raise ServerError("load the view image first (Load view image)")
+    return image
+
+
+def _draw_rect():
+    """Draw the settings' rectangle over the view image in an Image Editor that shows it."""
+    context = bpy.context
+    s = _settings(context)
+    space, region = context.space_data, context.region
+    image = bpy.data.images.get(s.view_image)
+    x0, y0, x1, y1 = s.rect
+    if image is None or space.image != image or not (x1 > x0 and y1 > y0):
+        return
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+
+    width, height = image.size
+    corners = [region.view2d.view_to_region(*pixel_to_view(x, y, width, height), clip=False)
+               for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))]
+    shader = gpu.shader.from_builtin("UNIFORM_COLOR")
+    batch = batch_for_shader(shader, "LINE_LOOP", {"pos": corners})
+    shader.bind()
+    shader.uniform_float("color", (1.0, 0.19, 0.19, 1.0))
+    batch.draw(shader)
 
 
 # --- operators ----------------------------------------------------------------------------
@@ -200,6 +271,7 @@ class GLOSS_OT_open(_Operator):
         obj = build_object(context, f"gloss_{s.mesh}", client.mesh(sid))
         obj["gloss_session"] = sid
         _refresh_texture(context, obj)
+        _list_views(context, client, sid)
         context.view_layer.objects.active = obj
         obj.select_set(True)
         s.status = f"session {sid[:8]} of {s.mesh}"
@@ -241,6 +313,7 @@ class GLOSS_OT_send(_Operator):
         obj["gloss_session"] = sid
         obj.location = source.matrix_world.translation  # the server's copy is unit-sized
         _refresh_texture(context, obj)
+        _list_views(context, client, sid)
         source.hide_set(True)
         context.view_layer.objects.active = obj
         obj.select_set(True)
@@ -347,6 +420,127 @@ class GLOSS_OT_reference(_JobOperator):
         return job
 
 
+class GLOSS_OT_load_view(_Operator):
+    bl_idname = "gloss.load_view"
+    bl_label = "Load view image"
+    bl_description = ("Load the chosen view's de-lit image (what a brush from it samples) and "
+                      "show it in the Image Editors")
+
+    def run(self, context):
+        obj = _session_object(context)
+        s = _settings(context)
+        if not s.region_view:
+            raise ServerError("this session has no view image: its DAG has no de-lit views "
+                              "(delight before backproject); make a reference from faces")
+        png = _client(context).view_image(obj["gloss_session"], s.region_view)
+        image = _load_png(png, f"gloss_view_{s.region_view}")
+        s.view_image, s.rect = image.name, (0, 0, 0, 0)
+        shown = 0
+        for window in context.window_manager.windows:
+            for area in window.screen.areas:
+                if area.type == "IMAGE_EDITOR":
+                    area.spaces.active.image = image
+                    area.tag_redraw()
+                    shown += 1
+        s.status = (f"view {s.region_view} in {shown} Image Editor(s): Drag rectangle on it"
+                    if shown else f"view {s.region_view} loaded as image {image.name}: open "
+                    "an Image Editor on it to drag a rectangle")
+        return {"FINISHED"}
+
+
+class GLOSS_OT_view_rect(_Operator):
+    bl_idname = "gloss.view_rect"
+    bl_label = "Drag rectangle"
+    bl_description = ("Drag a rectangle on the view image in an Image Editor (Esc: cancel); "
+                      "from a script, give x0, y0, x1, y1 in pixels of the image")
+
+    x0: bpy.props.FloatProperty(name="x0", description="left edge, pixels from the left")
+    y0: bpy.props.FloatProperty(name="y0", description="top edge, pixels from the top")
+    x1: bpy.props.FloatProperty(name="x1", description="right edge, pixels from the left")
+    y1: bpy.props.FloatProperty(name="y1", description="bottom edge, pixels from the top")
+
+    def run(self, context):
+        width, height = _view_image(context).size
+        x0, y0, x1, y1 = self.x0, self.y0, self.x1, self.y1
+        if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+            raise ServerError(f"the rectangle ({x0:g}, {y0:g}, {x1:g}, {y1:g}) must have "
+                              f"x0 < x1 and y0 < y1 inside the {width} x {height} image")
+        s = _settings(context)
+        s.rect = (x0, y0, x1, y1)
+        s.status = f"rectangle {x0:.0f}, {y0:.0f}, {x1:.0f}, {y1:.0f} on {s.region_view}"
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        try:
+            _view_image(context)
+        except ServerError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self._start = self._end = None
+        self._before = tuple(_settings(context).rect)
+        context.window_manager.modal_handler_add(self)
+        _settings(context).status = "drag a rectangle on the view image (Esc: cancel)"
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        if event.type in ("ESC", "RIGHTMOUSE"):
+            _settings(context).rect = self._before
+            _settings(context).status = "no rectangle dragged"
+            self._redraw(context)
+            return {"CANCELLED"}
+        at = self._pixel(context, event)
+        if event.type == "LEFTMOUSE" and event.value == "PRESS" and at is not None:
+            self._start = self._end = at
+        elif event.type == "MOUSEMOVE" and self._start is not None and at is not None:
+            self._end = at
+            _settings(context).rect = drag_rect(self._start, at)
+            self._redraw(context)
+        elif event.type == "LEFTMOUSE" and event.value == "RELEASE" and self._start is not None:
+            self.x0, self.y0, self.x1, self.y1 = drag_rect(self._start, self._end)
+            self._redraw(context)
+            return self.execute(context)
+        else:
+            return {"PASS_THROUGH"}  # zoom and pan the Image Editor meanwhile
+        return {"RUNNING_MODAL"}
+
+    def _pixel(self, context, event):
+        """The mouse in pixels of the view image, when it is over an Image Editor showing it
+        (the image region's view2d maps region pixels to the image's [0, 1] square)."""
+        image = _view_image(context)
+        for area in context.window.screen.areas:
+            if area.type != "IMAGE_EDITOR" or area.spaces.active.image != image:
+                continue
+            for region in area.regions:
+                if (region.type == "WINDOW" and region.x <= event.mouse_x < region.x + region.width
+                        and region.y <= event.mouse_y < region.y + region.height):
+                    u, v = region.view2d.region_to_view(event.mouse_x - region.x,
+                                                        event.mouse_y - region.y)
+                    return view_to_pixel(u, v, *image.size)
+        return None
+
+    def _redraw(self, context):
+        for area in context.window.screen.areas:
+            if area.type == "IMAGE_EDITOR":
+                area.tag_redraw()
+
+
+class GLOSS_OT_region_reference(_JobOperator):
+    bl_idname = "gloss.region_reference"
+    bl_label = "Reference from view region"
+    bl_description = ("Make a brush (the name in Name) from the faces the view sees inside the "
+                      "rectangle on its image; the next fills use it")
+
+    def start(self, context, client, sid):
+        s = _settings(context)
+        x0, y0, x1, y1 = s.rect
+        if not (s.view_image and x1 > x0 and y1 > y0):
+            raise ServerError("drag a rectangle on the view image first (Load view image, "
+                              "then Drag rectangle)")
+        job = client.brush_from_rect(sid, s.brush_name, s.region_view, [x0, y0, x1, y1])
+        s.brush = s.brush_name
+        return job
+
+
 class GLOSS_OT_undo(_JobOperator):
     bl_idname = "gloss.undo"
     bl_label = "Undo"
@@ -403,6 +597,7 @@ class GLOSS_PT_panel(bpy.types.Panel):
             if s.reference_source == "view":
                 col.prop(s, "view")
             col.operator("gloss.reference", icon="EYEDROPPER")
+            _draw_region(box.column(align=True), s)
             col = box.column(align=True)
             col.prop(s, "brush", text="Brush")
             col.prop(s, "params", text="Params")
@@ -415,17 +610,51 @@ class GLOSS_PT_panel(bpy.types.Panel):
         layout.label(text=s.status)
 
 
+def _draw_region(col, s) -> None:
+    """The controls of a reference from a rectangle on a view image."""
+    col.label(text="Or from a rectangle on a view:")
+    col.prop(s, "region_view", text="")
+    col.operator("gloss.load_view", icon="IMAGE_DATA")
+    col.operator("gloss.view_rect", icon="SELECT_SET")
+    col.prop(s, "rect", text="")
+    col.operator("gloss.region_reference", icon="EYEDROPPER")
+
+
+class GLOSS_PT_image_panel(bpy.types.Panel):
+    """Beside the view image: the same rectangle controls, in the Image Editor's sidebar."""
+
+    bl_label = "GLOSS reference"
+    bl_space_type = "IMAGE_EDITOR"
+    bl_region_type = "UI"
+    bl_category = "GLOSS"
+
+    def draw(self, context):
+        s = _settings(context)
+        obj = context.active_object
+        if obj is None or not obj.get("gloss_session"):
+            self.layout.label(text="select a GLOSS session's object")
+            return
+        self.layout.prop(s, "brush_name")
+        _draw_region(self.layout.column(align=True), s)
+        self.layout.label(text=s.status)
+
+
 CLASSES = (GlossSettings, GLOSS_OT_connect, GLOSS_OT_open, GLOSS_OT_send, GLOSS_OT_fill,
-           GLOSS_OT_reference, GLOSS_OT_undo, GLOSS_OT_redo, GLOSS_OT_cancel, GLOSS_PT_panel)
+           GLOSS_OT_reference, GLOSS_OT_load_view, GLOSS_OT_view_rect, GLOSS_OT_region_reference,
+           GLOSS_OT_undo, GLOSS_OT_redo, GLOSS_OT_cancel, GLOSS_PT_panel, GLOSS_PT_image_panel)
 
 
 def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Scene.gloss = bpy.props.PointerProperty(type=GlossSettings)
+    _DRAW.append(bpy.types.SpaceImageEditor.draw_handler_add(_draw_rect, (), "WINDOW",
+                                                             "POST_PIXEL"))
 
 
 def unregister():
+    while _DRAW:
+        bpy.types.SpaceImageEditor.draw_handler_remove(_DRAW.pop(), "WINDOW")
     del bpy.types.Scene.gloss
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

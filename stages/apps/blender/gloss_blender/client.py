@@ -7,6 +7,8 @@ packages), no bpy, so it is tested without Blender too.
     job = client.fill(sid, faces=[...], brush=None)
     state = client.wait(sid, job, on_progress=print)
     png = client.texture(sid)                # bytes of the current albedo PNG
+    views = client.views(sid)                # [{"id", "width", "height"}]: images to pick on
+    job = client.brush_from_rect(sid, "boxed", views[0]["id"], [60, 50, 130, 120])
 """
 
 from __future__ import annotations
@@ -131,6 +133,22 @@ class Client:
         body: dict[str, Any] = {"name": name, "faces": [int(f) for f in faces], "source": source}
         if view and source == "view":
             body["view"] = view
+        return self.json("POST", f"/api/sessions/{_quote(sid)}/brush", body)["job"]
+
+    def views(self, sid: str) -> list[dict]:
+        """The views a brush from a view may read, [{"id", "width", "height"}] (the size of
+        their images); ServerError (409) saying what the DAG lacks when it has none."""
+        return list(self.json("GET", f"/api/sessions/{_quote(sid)}/views")["views"])
+
+    def view_image(self, sid: str, view: str) -> bytes:
+        """A view's de-lit image as PNG bytes (16-bit sRGB): what a brush from it samples."""
+        return self.request("GET", f"/api/sessions/{_quote(sid)}/views/{_quote(view)}/image.png")
+
+    def brush_from_rect(self, sid: str, name: str, view: str, rect: list[float]) -> str:
+        """Queue a brush `name` from the faces the camera of `view` sees inside `rect` (x0, y0,
+        x1, y1) in pixels of its image (x right, y down from the top-left corner); returns the
+        job id."""
+        body = {"name": name, "view": view, "rect": [float(v) for v in rect]}
         return self.json("POST", f"/api/sessions/{_quote(sid)}/brush", body)["job"]
 
     def step(self, sid: str, kind: str) -> str:
