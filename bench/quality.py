@@ -13,8 +13,10 @@ meshes the DAG runs them for), and the baselines of stages.baselines.registry: U
 FSR and nearest known texel, the mean known colour, geometry_nn (each unseen patch copies the
 known patch of nearest geometry) and surface_knn (each unseen texel the mean colour of the known
 texels of nearest curvature and occlusion). An ablation is compared with gloss on its own
-meshes. The last line is one JSON object mapping each method to its mean swd, ssim_unseen and
-psnr_unseen (and how many meshes it ran on).
+meshes. Beside them each mesh's ground truth scored as a method on swd (`truth_swd`: what a
+perfect completion would score, since swd compares with the known patches, not the truth), and
+a verdict line naming the methods that score below it. The last line is one JSON object mapping
+each method to its mean swd, ssim_unseen and psnr_unseen (and how many meshes it ran on).
 """
 
 from __future__ import annotations
