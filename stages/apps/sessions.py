@@ -279,11 +279,12 @@ class Worker:
             self.stop()
             context = multiprocessing.get_context("spawn")
             self.conn, child = context.Pipe(duplex=True)
-            self.process = context.Process(
+            process = context.Process(
                 target=serve_jobs, args=(child,), daemon=True, name=self.name
             )
-            self.process.start()
+            process.start()
             child.close()
+            self.process = process  # other threads only ever see a started child
         return self.conn
 
     def stop(self) -> None:

@@ -967,8 +967,9 @@ def test_a_spare_worker_waits_for_the_next_session_and_counts_against_the_cap(
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             spare = manager._spare
-            if spare is not None and spare.process is not None:
-                return spare.process.pid
+            process = spare.process if spare is not None else None
+            if process is not None:
+                return process.pid
             time.sleep(0.05)
         return None
 
