@@ -28,7 +28,7 @@ from scipy import sparse
 from stages.geometry.backproject import TexelSurface, backproject, texel_surface
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
-from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffer
+from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffers
 from stages.geometry.sampling import sample_local_cameras
 from stages.geometry.uvraster import UVRaster, rasterize_uv
 
@@ -192,15 +192,20 @@ def extra_cameras(
     return cameras
 
 
+_CHUNK = 128  # cameras whose geometry buffers `camera_set` renders together
+
+
 def camera_set(
     mesh: Mesh, caster: RayCaster, texels: TexelMap, cameras: Sequence[Camera]
 ) -> CameraSet:
     """Render each camera's geometry buffer and keep its visibility column and texel projection."""
+    cameras = list(cameras)
     projections, face_ids = [], []
-    for camera in cameras:
-        g = render_gbuffer(mesh, camera, caster)
-        projections.append(project_texels(texels, camera, g))
-        face_ids.append(g.face_id)
+    for start in range(0, len(cameras), _CHUNK):  # a chunk's buffers at a time in memory
+        chunk = cameras[start : start + _CHUNK]
+        for camera, g in zip(chunk, render_gbuffers(mesh, chunk, caster), strict=True):
+            projections.append(project_texels(texels, camera, g))
+            face_ids.append(g.face_id.copy())
     return CameraSet(list(cameras), projections, visibility_matrix(face_ids, len(mesh.faces)))
 
 

@@ -163,21 +163,7 @@ class Camera:
         With `supersample` = s > 1 the grid is (s H, s W): s x s rays per pixel at the centres
         of an s x s subdivision of each pixel.
         """
-        s = int(supersample)
-        if s < 1:
-            raise ValueError(f"supersample must be >= 1, got {supersample!r}")
-        h, w = self.height * s, self.width * s
-        f = self.focal_px * s
-        x = (np.arange(w, dtype=np.float32) + 0.5 - w / 2) / np.float32(f)
-        y = (h / 2 - np.arange(h, dtype=np.float32) - 0.5) / np.float32(f)
-        inv_len = 1.0 / np.sqrt(x[None, :] ** 2 + y[:, None] ** 2 + 1.0)
-        rot = self.rotation.astype(np.float32)
-        # direction = (x right + y up - back) / |(x, y, -1)|, built channel by channel
-        d = np.empty((h, w, 3), dtype=np.float32)
-        for c in range(3):
-            d[:, :, c] = (x[None, :] * rot[0, c] + y[:, None] * rot[1, c] - rot[2, c]) * inv_len
-        origins = np.broadcast_to(np.asarray(self.position, dtype=np.float32), d.shape)
-        return Rays(origins, d)
+        return stacked_rays([self], supersample)
 
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """World points (n, 3) -> camera-frame points (n, 3) float64."""
@@ -249,3 +235,28 @@ def _cross(a, b) -> np.ndarray:
     a0, a1, a2 = (float(x) for x in a)
     b0, b1, b2 = (float(x) for x in b)
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def stacked_rays(cameras: list[Camera], supersample: int = 1) -> Rays:
+    """The rays of cameras of one size stacked into one tall image: (B s H, s W, 3), camera b's
+    `Camera.rays` in rows b s H .. (b + 1) s H (origins a broadcast view for one camera)."""
+    s = int(supersample)
+    if s < 1:
+        raise ValueError(f"supersample must be >= 1, got {supersample!r}")
+    h, w = cameras[0].height * s, cameras[0].width * s
+    f = np.array([c.focal_px * s for c in cameras], dtype=np.float32)[:, None]
+    x = (np.arange(w, dtype=np.float32) + 0.5 - w / 2) / f  # (B, w)
+    y = (h / 2 - np.arange(h, dtype=np.float32) - 0.5) / f  # (B, h)
+    inv_len = 1.0 / np.sqrt(x[:, None, :] ** 2 + y[:, :, None] ** 2 + 1.0)
+    rot = np.stack([c.rotation for c in cameras]).astype(np.float32)[:, :, :, None, None]
+    # direction = (x right + y up - back) / |(x, y, -1)|, built channel by channel
+    d = np.empty((len(cameras), h, w, 3), dtype=np.float32)
+    for c in range(3):
+        d[..., c] = (x[:, None, :] * rot[:, 0, c] + y[:, :, None] * rot[:, 1, c]
+                     - rot[:, 2, c]) * inv_len
+    origins = np.stack([np.asarray(c.position, dtype=np.float32) for c in cameras])
+    if len(cameras) == 1:
+        origins = np.broadcast_to(origins[0], (h, w, 3))
+    else:
+        origins = np.repeat(origins, h * w, axis=0).reshape(len(cameras) * h, w, 3)
+    return Rays(origins, d.reshape(len(cameras) * h, w, 3))

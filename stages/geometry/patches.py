@@ -19,7 +19,7 @@ import numpy as np
 
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
-from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffer
+from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffers
 from stages.geometry.texture import render_material
 
 if TYPE_CHECKING:  # torch is imported only by `to_patch_batch`
@@ -102,8 +102,7 @@ def render_patches(
         alpha_texture = np.zeros((1, 1), dtype=np.float32)
 
     albedo, known, coverage, normals, positions, material, gbuffers = [], [], [], [], [], [], []
-    for camera in cams:
-        g = render_gbuffer(mesh, camera, caster)
+    for g in render_gbuffers(mesh, cams, caster):
         images = render_material(g, albedo_texture, alpha_texture, material_texture)
         albedo.append(images.albedo)
         known.append((images.alpha >= KNOWN_THRESHOLD) & g.mask)

@@ -14,6 +14,7 @@ the page faults that dominated whole-image passes.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -22,7 +23,7 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
-from stages.geometry.cameras import Camera
+from stages.geometry.cameras import Camera, stacked_rays
 from stages.geometry.mesh import Mesh
 from stages.geometry.tangents import apply_normal_map, vertex_tangents
 from stages.geometry.texture import sample_texture
@@ -164,6 +165,15 @@ def render_gbuffer(mesh: Mesh, camera: Camera, caster: RayCaster, supersample: i
     caster      : `RayCaster(mesh)` for this same mesh object
     supersample : odd s >= 1; s x s rays per pixel, with box-filtered float images (see GBuffer)
     """
+    return render_gbuffers(mesh, [camera], caster, supersample)[0]
+
+
+def render_gbuffers(
+    mesh: Mesh, cameras: Sequence[Camera], caster: RayCaster, supersample: int = 1
+) -> list[GBuffer]:
+    """`render_gbuffer` of each of `cameras` (all of one size), bit for bit, with the rays of
+    small cameras cast together: one Embree call per band of rays instead of one per camera
+    (patch cameras of 32 px render ~3x faster this way)."""
     if caster.mesh is not mesh:
         raise ValueError(
             "caster was built for a different mesh: build RayCaster(mesh) once per mesh and "
@@ -176,49 +186,66 @@ def render_gbuffer(mesh: Mesh, camera: Camera, caster: RayCaster, supersample: i
             f"subsamples), got {supersample!r}: use 1, 3 or 5"
         )
     s = int(s)
-    h, w = camera.height, camera.width
+    cams = list(cameras)
+    sizes = {(c.height, c.width) for c in cams}
+    if len(sizes) > 1:
+        raise ValueError(f"cameras rendered together must be of one size, got {sorted(sizes)}")
+    if not cams:
+        return []
+    h, w = cams[0].height, cams[0].width
 
-    # 1. Cast and shade in bands of pixel rows.
-    rays = camera.rays(s)
-    out = _Buffers(h, w, s)
-    band = max(1, _BAND_RAYS // (w * s * s))
-    for r0 in range(0, h, band):
-        r1 = min(h, r0 + band)
+    # 1. Cast and shade in bands: of pixel rows within a camera of at least _BAND_RAYS rays,
+    #    else of whole cameras (camera b's rows are b h .. (b + 1) h of one tall image).
+    rays = stacked_rays(cams, s)
+    out = _Buffers(len(cams) * h, w, s)
+    per_camera = h * w * s * s
+    if per_camera >= _BAND_RAYS:
+        rows = max(1, _BAND_RAYS // (w * s * s))
+        bands = [(b * h + r0, b * h + min(h, r0 + rows))
+                 for b in range(len(cams)) for r0 in range(0, h, rows)]
+    else:
+        k = _BAND_RAYS // per_camera
+        bands = [(b * h, min(len(cams), b + k) * h) for b in range(0, len(cams), k)]
+    for r0, r1 in bands:
         sub = slice(r0 * s, r1 * s)
+        parts = [(cams[b], slice((max(r0, b * h) - r0) * s * s * w,
+                                 (min(r1, (b + 1) * h) - r0) * s * s * w))
+                 for b in range(r0 // h, (r1 - 1) // h + 1)]
         samples = _shade(
-            mesh,
-            camera,
-            caster,
-            rays.origins[sub].reshape(-1, 3),
+            mesh, parts, caster, rays.origins[sub].reshape(-1, 3),
             rays.directions[sub].reshape(-1, 3),
         )
         out.write(samples, r0, r1)
 
     # 2. Positions relative to the anchor pixel, in the camera frame.
-    anchor, centre_covered = _anchor(out.mask, camera.centre_pixel)
-    if anchor[0] < 0:
-        rel = np.zeros((h, w, 3), dtype=np.float32)
-    else:
-        rot = camera.rotation
-        affine = np.concatenate([rot, -rot @ out.anchor_point(anchor)[:, None]], axis=1)
-        rel = cv2.transform(out.position, affine.astype(np.float32))  # rot (p - anchor point)
-        rel[~out.covered] = 0.0
-
-    return GBuffer(
-        face_id=out.face_id,
-        bary=out.bary,
-        depth=out.depth,
-        position=out.position,
-        normal_world=out.normal_world,
-        normal_cam=out.normal_cam,
-        rel_position=rel,
-        uv=out.uv,
-        mask=out.mask,
-        anchor=anchor,
-        centre_covered=centre_covered,
-        uv_samples=out.uv_samples,
-        sample_mask=out.sample_mask,
-    )
+    buffers = []
+    for b, camera in enumerate(cams):
+        own = slice(b * h, (b + 1) * h)
+        anchor, centre_covered = _anchor(out.mask[own], camera.centre_pixel)
+        if anchor[0] < 0:
+            rel = np.zeros((h, w, 3), dtype=np.float32)
+        else:
+            rot = camera.rotation
+            point = out.anchor_point((anchor[0] + b * h, anchor[1]))
+            affine = np.concatenate([rot, -rot @ point[:, None]], axis=1)
+            rel = cv2.transform(out.position[own], affine.astype(np.float32))
+            rel[~out.covered[own]] = 0.0
+        buffers.append(GBuffer(
+            face_id=out.face_id[own],
+            bary=out.bary[own],
+            depth=out.depth[own],
+            position=out.position[own],
+            normal_world=out.normal_world[own],
+            normal_cam=out.normal_cam[own],
+            rel_position=rel,
+            uv=out.uv[own],
+            mask=out.mask[own],
+            anchor=anchor,
+            centre_covered=centre_covered,
+            uv_samples=out.uv_samples[own],
+            sample_mask=out.sample_mask[own],
+        ))
+    return buffers
 
 
 # Rays per band of `render_gbuffer` (~16 floats of temporaries each).
@@ -241,9 +268,14 @@ class _Samples(NamedTuple):
 
 
 def _shade(
-    mesh: Mesh, camera: Camera, caster: RayCaster, origins: np.ndarray, directions: np.ndarray
+    mesh: Mesh,
+    parts: list[tuple[Camera, slice]],
+    caster: RayCaster,
+    origins: np.ndarray,
+    directions: np.ndarray,
 ) -> _Samples:
-    """Cast rays (n, 3) and compute every per-ray quantity of the buffer."""
+    """Cast rays (n, 3) and compute every per-ray quantity of the buffer; `parts` names the
+    camera of each slice of the rays."""
     hits = caster.intersect(origins, directions)
     face, u, v, t = hits["primID"], hits["u"], hits["v"], hits["tfar"]
     hit = face >= 0
@@ -256,18 +288,23 @@ def _shade(
     else:
         tangent_space = sample_texture(mesh.normal_map, uv.T)
         normal = np.ascontiguousarray(apply_normal_map(attrs[0:3].T, attrs[5:9].T, tangent_space).T)
-    rot = camera.rotation.astype(np.float32)
     d = np.ascontiguousarray(directions.T)
     t *= hit_f
-    depth = t * (rot[2] @ -d)
-    depth[~hit] = np.inf
+    depth = np.empty_like(t)
+    normal_cam = np.empty_like(normal)
+    for camera, rays in parts:  # the camera-frame products one camera at a time
+        rot = camera.rotation.astype(np.float32)
+        depth[rays] = t[rays] * (rot[2] @ -np.ascontiguousarray(d[:, rays]))
+        normal_cam[:, rays] = rot @ np.ascontiguousarray(normal[:, rays])
     position = d
     position *= t
-    position += np.asarray(camera.position, dtype=np.float32)[:, None]
+    for camera, rays in parts:
+        position[:, rays] += np.asarray(camera.position, dtype=np.float32)[:, None]
+    depth[~hit] = np.inf
     position *= hit_f
     bary = np.stack([1.0 - u - v, u, v])
     bary *= hit_f
-    return _Samples(hit, face, depth, bary, position, normal, rot @ normal, uv)
+    return _Samples(hit, face, depth, bary, position, normal, normal_cam, uv)
 
 
 class _Buffers:

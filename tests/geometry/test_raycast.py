@@ -10,7 +10,7 @@ import trimesh
 
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
-from stages.geometry.raycast import RayCaster, render_gbuffer
+from stages.geometry.raycast import RayCaster, render_gbuffer, render_gbuffers
 from stages.geometry.sampling import (
     face_sampling_weights,
     sample_local_cameras,
@@ -149,6 +149,37 @@ def test_threaded_ray_queries_equal_one_thread(fine_sphere):
     assert all(np.array_equal(x, y) for x, y in zip(ga, gb, strict=True))
     with pytest.raises(ValueError, match="threads must be at least 1"):
         RayCaster(fine_sphere, threads=0)
+
+
+@pytest.mark.parametrize("size, supersample", [(32, 1), (12, 3), (130, 1)])
+def test_cameras_rendered_together_equal_one_at_a_time(fine_sphere, size, supersample):
+    """Bands of whole small cameras (32 px: 16 per cast, threaded), of rows for a large one
+    (130 px), supersampled: every field of every buffer bit for bit, misses and moved anchors
+    included."""
+    rng = np.random.default_rng(size)
+    cams = []
+    for i in range(40 if size < 100 else 3):
+        d = _random_unit(rng)
+        target = rng.normal(size=3) * (0.6 if i % 3 == 0 else 0.05)  # some look past the edge
+        cams.append(Camera(tuple(d * rng.uniform(0.7, 2.5)), tuple(target), (0, 1, 0) if
+                           abs(d[1]) < 0.9 else (1, 0, 0), float(rng.uniform(0.3, 1.2)), size,
+                           size))
+    caster = RayCaster(fine_sphere)
+    together = render_gbuffers(fine_sphere, cams, caster, supersample)
+    assert len(together) == len(cams)
+    for cam, g in zip(cams, together, strict=True):
+        alone = render_gbuffer(fine_sphere, cam, caster, supersample)
+        assert g.anchor == alone.anchor and g.centre_covered == alone.centre_covered
+        for name, a, b in zip(g._fields, g, alone, strict=True):
+            if isinstance(a, np.ndarray):
+                assert a.shape == b.shape and np.array_equal(a, b), name
+    assert any(g.mask.any() for g in together) and any(not g.mask.all() for g in together)
+    if size < 100:  # 40 cameras: some miss the centre and move their anchor
+        assert any(g.mask.any() and not g.centre_covered for g in together)
+    with pytest.raises(ValueError, match="must be of one size"):
+        render_gbuffers(fine_sphere, [cams[0], Camera((0, 0, 2), (0, 0, 0), (0, 1, 0), 0.5, 8,
+                                                       8)], caster)
+    assert render_gbuffers(fine_sphere, [], caster) == []
 
 
 def _check_local_cameras(mesh: Mesh, rng: np.random.Generator, n: int) -> float:
