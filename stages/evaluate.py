@@ -62,6 +62,8 @@ class EvaluateParams(Params):
     params=EvaluateParams,
 )
 def evaluate(ctx: Context[EvaluateParams]) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
 
     from stages.baselines.registry import BASELINES as METHODS
@@ -100,13 +102,18 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     options = {"fsr": {"max_size": p.fsr_max_size},
                "geometry_nn": {"rng": np.random.default_rng(ctx.seed), "caster": caster},
                "surface_knn": {"rng": np.random.default_rng(ctx.seed)}}
-    for name in p.baselines:
-        fill = METHODS[name]
-        textures[name] = fill(texture, known, surface, **options.get(name, {})).astype(np.float32)
-    # 3. Cameras and reference renders, then each method's metrics on the same cameras.
-    cams = protocol.evaluation_cameras(mesh, raster, alpha, camera, ctx.rng, p.patches,
-                                       p.patch_resolution)
-    ref = protocol.reference_renders(mesh, caster, cams, texture, alpha, truth)
+    with ThreadPoolExecutor(1) as beside:  # FSR holds one core for seconds, without the GIL
+        fsr = (beside.submit(METHODS["fsr"], texture, known, surface, **options["fsr"])
+               if "fsr" in p.baselines else None)
+        fills = {name: METHODS[name](texture, known, surface, **options.get(name, {}))
+                 for name in p.baselines if name != "fsr"}
+        # 3. Cameras and reference renders, then each method's metrics on the same cameras.
+        cams = protocol.evaluation_cameras(mesh, raster, alpha, camera, ctx.rng, p.patches,
+                                           p.patch_resolution)
+        ref = protocol.reference_renders(mesh, caster, cams, texture, alpha, truth)
+        if fsr is not None:
+            fills["fsr"] = fsr.result()
+    textures.update({name: fills[name].astype(np.float32) for name in p.baselines})
     renders = protocol.method_renders(mesh, caster, cams, textures)
     metrics = {}
     progress = ctx.progress(len(textures), "methods")
