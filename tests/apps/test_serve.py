@@ -697,6 +697,8 @@ def test_the_page_selects_fills_undoes_and_exports_in_a_browser(served, session)
             assert filled["history"][-1]["brush"] == "picked"
             assert "picked" in filled["brushes"]
             assert browser.find_element(By.ID, "count").text == "0"  # the selection clears
+            listed = browser.find_element(By.CSS_SELECTOR, f"option[value='{sid}']").text
+            assert listed.endswith(f"({filled['cursor']}/{filled['steps']})"), listed
             # a reference from a region of the current texture (the faces just filled)
             assert paint(0, 0) > 0
             from selenium.webdriver.support.ui import Select

@@ -306,6 +306,8 @@ function connect() {
 
 function showState(session) {
   hasTexture = session.texture;
+  const listed = [...$("sessions").options].find((o) => o.value === session.id);
+  if (listed) listed.textContent = sessionLabel(session);
   $("undo").disabled = !session.can_undo;
   $("redo").disabled = !session.can_redo;
   const brush = $("brush"), current = brush.value;
@@ -372,10 +374,12 @@ $("upload").onclick = async () => {
 async function listSessions(chosen) {
   const { sessions } = await api("GET", "/api/sessions");
   $("sessions").innerHTML = '<option value="">(pick a session)</option>' + sessions.map(
-    (s) => `<option value="${s.id}">${s.mesh} ${s.id.slice(0, 8)} (${s.cursor}/${s.steps})` +
-           "</option>").join("");
+    (s) => `<option value="${s.id}">${sessionLabel(s)}</option>`).join("");
   if (chosen) $("sessions").value = chosen;
 }
+
+// a session in the list: its mesh, id and place in its history (steps done / steps)
+const sessionLabel = (s) => `${s.mesh} ${s.id.slice(0, 8)} (${s.cursor}/${s.steps})`;
 
 (async () => {
   const { meshes } = await api("GET", "/api/meshes");
