@@ -6,9 +6,10 @@ For each mesh and size (64^2, the default patch size, 256^2, 512^2) it times `re
 from 8 local cameras (the paper's patch cameras, d = 0.25, fov 0.6: the surface fills the view,
 the slow case) and from 8 global cameras (the whole mesh in view), and Embree's ray casting
 alone; then 128 patch cameras of 32^2 on fish rendered one at a time and together
-(`render_gbuffers`), and one back-projection of a 512^2 view into 1024^2 and 2048^2 textures
-of fish. Each figure is the median over cameras of the best of `--repeats` runs (other work
-shares the CPUs, so single runs are noisy). The last line is one JSON object.
+(`render_gbuffers`) and as patches (`render_patches`), and one back-projection of a 512^2 view
+into 1024^2 and 2048^2 textures of fish. Each figure is the median over cameras of the best of
+`--repeats` runs (other work shares the CPUs, so single runs are noisy). The last line is one
+JSON object.
 
     python bench/render.py [--meshes ../shared/meshes] [--repeats 5] [--clock wall|cpu]
 
@@ -34,6 +35,7 @@ from stages.geometry.backproject import backproject, texel_surface
 from stages.geometry.cameras import Camera
 from stages.geometry.lit import LitRenderer
 from stages.geometry.mesh import Mesh
+from stages.geometry.patches import render_patches
 from stages.geometry.raycast import RayCaster, render_gbuffer, render_gbuffers
 from stages.geometry.sampling import sample_global_cameras, sample_local_cameras
 from stages.geometry.texture import render_material
@@ -136,10 +138,14 @@ def main() -> None:
                     args.repeats, clock) / 128
     together = best_ms(lambda: render_gbuffers(mesh, patch.cameras, caster), args.repeats,
                        clock) / 128
+    patches = best_ms(lambda: render_patches(mesh, caster, patch.cameras, texture,
+                                             features=mesh.vertices), args.repeats, clock) / 128
     results["fish_gbuffer_32_each_ms"] = round(alone, 3)
     results["fish_gbuffer_32_together_ms"] = round(together, 3)
+    results["fish_render_patches_32_ms"] = round(patches, 3)
     print(f"fish: 128 patch cameras of 32^2, per camera: one at a time {alone:.3f} ms, "
-          f"together (render_gbuffers) {together:.3f} ms")
+          f"together (render_gbuffers) {together:.3f} ms; render_patches with the texture and "
+          f"per-vertex features {patches:.3f} ms")
     cams = sample_global_cameras(8, rng, fov_y=math.radians(40), resolution=512)
     buffers = [render_gbuffer(mesh, c, caster) for c in cams]
     views = [render_material(gb, texture).albedo for gb in buffers]

@@ -45,7 +45,7 @@ from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.patches import Patches, render_patches, to_patch_batch
 from stages.geometry.raycast import RayCaster
-from stages.geometry.texture import render_material
+from stages.geometry.texture import render_materials
 
 if TYPE_CHECKING:
     import torch
@@ -200,8 +200,8 @@ def inpaint_batch(
     prior = {}
     if k := model.config.geometry_prior:  # targets' holes show a texture made for them
         if pool.prior_texture is not None:
-            colour = np.stack([render_material(g, pool.prior_texture).albedo
-                               for g in targets.gbuffers])
+            colour = np.stack([m.albedo for m in render_materials(targets.gbuffers,
+                                                                  pool.prior_texture)])
             weight = targets.coverage
         else:  # the brush's patches of nearest geometry
             same = pool.describe is normal_statistics  # the prior's descriptor, at its grid

@@ -25,7 +25,7 @@ import numpy as np
 
 from stages.apps.coverage import TexelProjection
 from stages.geometry.raycast import GBuffer
-from stages.geometry.texture import render_material, sample_image
+from stages.geometry.texture import render_materials, sample_image
 
 if TYPE_CHECKING:
     import torch
@@ -174,8 +174,7 @@ class UVFusion:
         start = time.perf_counter()
         texture, defined = self.fused_texture(images)
         out = np.array(images, dtype=np.float32, copy=True)
-        for i, g in enumerate(self.gbuffers):
-            rendered = render_material(g, texture, defined)
+        for i, rendered in enumerate(render_materials(self.gbuffers, texture, defined)):
             take = rendered.alpha >= _DEFINED
             out[i][take] = rendered.albedo[take]
         self.seconds += time.perf_counter() - start

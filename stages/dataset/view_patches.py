@@ -23,7 +23,7 @@ from stages.geometry.mesh import Mesh
 from stages.geometry.patches import render_patches
 from stages.geometry.raycast import GBuffer, RayCaster
 from stages.geometry.sampling import sample_local_cameras
-from stages.geometry.texture import render_material, texels_read
+from stages.geometry.texture import render_materials, texels_read
 
 FIELDS = ("albedo", "known", "coverage", "normals", "positions", "features")
 
@@ -104,6 +104,6 @@ def sample_view_patches(
     arrays["albedo"] *= arrays["known"][..., None]
     prior = held_out_prior(texture, alpha > 0, surface, texel_features, rng=rng,
                            block=s.prior_block, where=texels_read(gbuffers, len(texture)))
-    arrays["prior"] = (np.stack([render_material(g, prior).albedo for g in gbuffers])
+    arrays["prior"] = (np.stack([m.albedo for m in render_materials(gbuffers, prior)])
                        * arrays["coverage"][..., None]).astype(np.float32)
     return ViewSample(arrays, metas, gbuffers)

@@ -20,7 +20,7 @@ import numpy as np
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffers
-from stages.geometry.texture import render_material
+from stages.geometry.texture import render_materials
 
 if TYPE_CHECKING:  # torch is imported only by `to_patch_batch`
     from stages.model.batch import PatchBatch
@@ -101,16 +101,16 @@ def render_patches(
         albedo_texture = np.zeros((1, 1, 3), dtype=np.float32)
         alpha_texture = np.zeros((1, 1), dtype=np.float32)
 
-    albedo, known, coverage, normals, positions, material, gbuffers = [], [], [], [], [], [], []
-    for g in render_gbuffers(mesh, cams, caster):
-        images = render_material(g, albedo_texture, alpha_texture, material_texture)
+    albedo, known, coverage, normals, positions, material = [], [], [], [], [], []
+    gbuffers = render_gbuffers(mesh, cams, caster)
+    materials = render_materials(gbuffers, albedo_texture, alpha_texture, material_texture)
+    for g, images in zip(gbuffers, materials, strict=True):
         albedo.append(images.albedo)
         known.append((images.alpha >= KNOWN_THRESHOLD) & g.mask)
         coverage.append(g.mask)
         normals.append(g.normal_cam)
         positions.append(g.rel_position)
         material.append(images.material)
-        gbuffers.append(g)
     f32 = np.float32
     return Patches(
         albedo=np.stack(albedo).astype(f32, copy=False),
@@ -121,18 +121,21 @@ def render_patches(
         material=None if material_texture is None else np.stack(material),
         gbuffers=gbuffers,
         cameras=cams,
-        features=None if features is None else np.stack(
-            [vertex_values(g, mesh.faces, features) for g in gbuffers]),
+        features=None if features is None else vertex_values(gbuffers, mesh.faces, features),
     )
 
 
-def vertex_values(gbuffer: GBuffer, faces: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(H, W, F) float32 per-vertex `values` (V, F) interpolated at each pixel's hit by its
-    barycentrics (the pixel-centre hit; 0 off the mesh)."""
-    out = np.zeros((*gbuffer.face_id.shape, values.shape[1]), dtype=np.float32)
-    hit = gbuffer.face_id >= 0
-    corners = values[faces[gbuffer.face_id[hit]]]  # (n, 3, F)
-    out[hit] = np.einsum("nj,njf->nf", gbuffer.bary[hit], corners)
+def vertex_values(gbuffers: Sequence[GBuffer], faces: np.ndarray,
+                  values: np.ndarray) -> np.ndarray:
+    """(B, H, W, F) float32 per-vertex `values` (V, F) interpolated at each pixel's hit of each
+    of B geometry buffers of one size, by its barycentrics (the pixel-centre hit; 0 off the
+    mesh)."""
+    face_id = np.stack([g.face_id for g in gbuffers])
+    bary = np.stack([g.bary for g in gbuffers])
+    out = np.zeros((*face_id.shape, values.shape[1]), dtype=np.float32)
+    hit = face_id >= 0
+    corners = values[faces[face_id[hit]]]  # (n, 3, F)
+    out[hit] = np.einsum("nj,njf->nf", bary[hit], corners)
     return out
 
 

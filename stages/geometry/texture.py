@@ -85,6 +85,17 @@ def render_material(
     material : (T, T', C) float material texture (e.g. metallic/roughness packed as RGB), or None
     Textures may have different resolutions. Outputs are zero outside `gbuffer.mask`.
     """
+    return render_materials([gbuffer], albedo, alpha, material)[0]
+
+
+def render_materials(
+    gbuffers: Sequence[GBuffer],
+    albedo: np.ndarray,
+    alpha: np.ndarray | None = None,
+    material: np.ndarray | None = None,
+) -> list[MaterialImages]:
+    """`render_material` of each of several geometry buffers (of one supersampling), bit for
+    bit, with one lookup per texture for all of their pixels (many small patches at once)."""
     alb = _as_image(albedo, "albedo")
     if alb.ndim != 3 or alb.shape[2] != 3:
         raise ValueError(f"albedo must be (T, T, 3), got {alb.shape}")
@@ -94,24 +105,35 @@ def render_material(
     mat = None if material is None else _as_image(material, "material")
     if mat is not None and mat.ndim != 3:
         raise ValueError(f"material must be (T, T, C), got {mat.shape}")
+    if not gbuffers:
+        return []
+    n_sub = gbuffers[0].uv_samples.shape[2]
+    if any(g.uv_samples.shape[2] != n_sub for g in gbuffers):
+        raise ValueError("geometry buffers rendered together must share one supersampling")
 
-    h, w = gbuffer.mask.shape
-    inside = np.flatnonzero(gbuffer.mask)
-    n_sub = gbuffer.uv_samples.shape[2]
-    uv = gbuffer.uv_samples.reshape(h * w, n_sub, 2)[inside]
-    weight = gbuffer.sample_mask.reshape(h * w, n_sub)[inside].astype(np.float32)
+    inside = [np.flatnonzero(g.mask) for g in gbuffers]
+    uv = np.concatenate([g.uv_samples.reshape(-1, n_sub, 2)[i]
+                         for g, i in zip(gbuffers, inside, strict=True)])
+    weight = np.concatenate([g.sample_mask.reshape(-1, n_sub)[i]
+                             for g, i in zip(gbuffers, inside, strict=True)]).astype(np.float32)
     weight /= np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
+    cuts = np.cumsum([len(i) for i in inside])[:-1]
 
-    def render(tex: np.ndarray) -> np.ndarray:
+    def render(tex: np.ndarray) -> list[np.ndarray]:
         values = sample_texture(tex, uv)
         # average the covered subsamples (a no-op copy-free slice without supersampling)
         values = values[:, 0] if n_sub == 1 else np.einsum("ns,ns...->n...", weight, values)
-        out = np.zeros((h * w, *tex.shape[2:]), dtype=np.float32)
-        out[inside] = values
-        return out.reshape(h, w, *tex.shape[2:])
+        images = []
+        for g, where, part in zip(gbuffers, inside, np.split(values, cuts), strict=True):
+            out = np.zeros((g.mask.size, *tex.shape[2:]), dtype=np.float32)
+            out[where] = part
+            images.append(out.reshape(*g.mask.shape, *tex.shape[2:]))
+        return images
 
-    alpha_out = gbuffer.mask.astype(np.float32) if alpha_img is None else render(alpha_img)
-    return MaterialImages(render(alb), alpha_out, None if mat is None else render(mat))
+    alphas = ([g.mask.astype(np.float32) for g in gbuffers] if alpha_img is None
+              else render(alpha_img))
+    mats = [None] * len(gbuffers) if mat is None else render(mat)
+    return [MaterialImages(a, b, m) for a, b, m in zip(render(alb), alphas, mats, strict=True)]
 
 
 def texels_read(gbuffers: Sequence[GBuffer], size: int) -> np.ndarray:
@@ -151,12 +173,13 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray, wrap: bool) -> np
     # remap wraps or clamps any coordinate itself, but its integer conversion overflows for
     # huge ones: bring those near the image first (rare; np.mod would cost ~3x the lookup).
     if xs.size and max(np.abs(xs).max(), np.abs(ys).max()) > _FAR:
-        if wrap:
-            xs = xs - w * np.floor(xs / w)
-            ys = ys - h * np.floor(ys / h)
+        far = (np.abs(xs) > _FAR) | (np.abs(ys) > _FAR)  # only these: a lookup's result
+        if wrap:                                         # never depends on the others
+            xs[far] = xs[far] - w * np.floor(xs[far] / w)
+            ys[far] = ys[far] - h * np.floor(ys[far] / h)
         else:
-            xs = np.clip(xs, -1.0, w)
-            ys = np.clip(ys, -1.0, h)
+            xs[far] = np.clip(xs[far], -1.0, w)
+            ys[far] = np.clip(ys[far], -1.0, h)
     n = len(xs)
     rows = max(1, -(-n // _MAP_WIDTH))
     map_x = np.zeros(rows * _MAP_WIDTH, dtype=np.float32)

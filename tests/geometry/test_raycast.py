@@ -16,7 +16,8 @@ from stages.geometry.sampling import (
     sample_local_cameras,
     visible_pixel_counts,
 )
-from stages.geometry.texture import render_material, sample_texture
+from stages.geometry.patches import vertex_values
+from stages.geometry.texture import render_material, render_materials, sample_texture
 from tests.geometry.render_meshes import grid_plane, load_shared, uv_sphere
 
 
@@ -270,6 +271,38 @@ def test_render_material_maps_textures_at_the_buffer_uvs(plane):
     assert plain.material is None
     with pytest.raises(ValueError, match=r"albedo must be \(T, T, 3\)"):
         render_material(gb, albedo[..., :2])
+
+
+@pytest.mark.parametrize("supersample", [1, 3])
+def test_materials_of_many_buffers_equal_one_at_a_time(supersample):
+    """One lookup per texture for many buffers gives each buffer's `render_material` bit for
+    bit (albedo, alpha, material; misses included), and the features interpolated over many
+    buffers each one's."""
+    sphere = uv_sphere(24, 48)
+    rng = np.random.default_rng(supersample)
+    caster = RayCaster(sphere)
+    cams = [Camera(tuple(_random_unit(rng) * rng.uniform(0.7, 2.0)), (0, 0, 0), (0, 1, 0),
+                   float(rng.uniform(0.4, 1.0)), 20, 20) for _ in range(12)]
+    buffers = render_gbuffers(sphere, cams, caster, supersample)
+    albedo = rng.random((16, 16, 3)).astype(np.float32)
+    alpha = rng.random((8, 8)).astype(np.float32)
+    material = rng.random((32, 32, 2)).astype(np.float32)
+    for textures in ((albedo,), (albedo, alpha, material)):
+        together = render_materials(buffers, *textures)
+        for g, images in zip(buffers, together, strict=True):
+            alone = render_material(g, *textures)
+            for a, b in zip(images, alone, strict=True):
+                assert (a is None and b is None) or np.array_equal(a, b)
+    assert render_materials([], albedo) == []
+    features = rng.random((len(sphere.vertices), 5)).astype(np.float32)
+    many = vertex_values(buffers, sphere.faces, features)
+    assert many.shape == (12, 20, 20, 5)
+    for g, values in zip(buffers, many, strict=True):
+        assert np.array_equal(values, vertex_values([g], sphere.faces, features)[0])
+        assert np.all(values[~g.mask] == 0) and np.any(values[g.mask] != 0)
+    other = render_gbuffer(sphere, cams[0], caster, 5)
+    with pytest.raises(ValueError, match="share one supersampling"):
+        render_materials([buffers[0], other], albedo)
 
 
 def test_render_material_supersampled_averages_subsamples():
