@@ -15,13 +15,14 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 import urllib.request
 from pathlib import Path
+
+from local_server import gloss_serve  # scripts/local_server.py, beside this file
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -101,39 +102,21 @@ def main() -> None:
             raise SystemExit(f"{tool} is not installed: apt install blender xvfb")
     from stages.apps.blender_command import write_addon
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    base = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--dag", args.dag,
-                               "--store", args.store, "--port", str(port)], cwd=REPO)
-    try:
-        end = time.monotonic() + 60
-        while True:
-            try:
-                urllib.request.urlopen(f"{base}/api/health", timeout=2)
-                break
-            except OSError:
-                if time.monotonic() > end or server.poll() is not None:
-                    raise SystemExit("gloss serve did not start") from None
-                time.sleep(0.3)
-        with tempfile.TemporaryDirectory() as tmp:
-            tmp = Path(tmp)
-            write_addon(tmp / "gloss_blender.zip")
-            faces = _faces_near_a_point(base, args.mesh, args.fraction)
-            spec = {"zip": str(tmp / "gloss_blender.zip"), "server": base, "mesh": args.mesh,
-                    "faces": faces, "out": str(args.out.resolve())}
-            (tmp / "spec.json").write_text(json.dumps(spec))
-            (tmp / "inside.py").write_text(INSIDE)
-            env = {**os.environ, "HOME": str(tmp), "BLENDER_USER_SCRIPTS": str(tmp / "scripts"),
-                   "BLENDER_USER_CONFIG": str(tmp / "config")}
-            subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1400x860x24", "blender",
-                            "--factory-startup", "--enable-event-simulate", "--python",
-                            str(tmp / "inside.py"), "--", str(tmp / "spec.json")],
-                           check=True, env=env, timeout=900)
-    finally:
-        server.terminate()
-        server.wait(timeout=20)
+    with (gloss_serve(Path(args.dag).resolve(), Path(args.store).resolve()) as base,
+          tempfile.TemporaryDirectory() as tmp):
+        tmp = Path(tmp)
+        write_addon(tmp / "gloss_blender.zip")
+        faces = _faces_near_a_point(base, args.mesh, args.fraction)
+        spec = {"zip": str(tmp / "gloss_blender.zip"), "server": base, "mesh": args.mesh,
+                "faces": faces, "out": str(args.out.resolve())}
+        (tmp / "spec.json").write_text(json.dumps(spec))
+        (tmp / "inside.py").write_text(INSIDE)
+        env = {**os.environ, "HOME": str(tmp), "BLENDER_USER_SCRIPTS": str(tmp / "scripts"),
+               "BLENDER_USER_CONFIG": str(tmp / "config")}
+        subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1400x860x24", "blender",
+                        "--factory-startup", "--enable-event-simulate", "--python",
+                        str(tmp / "inside.py"), "--", str(tmp / "spec.json")],
+                       check=True, env=env, timeout=900)
     print(f"wrote {args.out}")
 
 

@@ -14,18 +14,17 @@ picture shows the outline, the brush it made and the filled faces.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import math
 import os
 import shutil
-import socket
-import subprocess
 import sys
 import time
 import urllib.request
 from pathlib import Path
+
+from local_server import gloss_serve  # scripts/local_server.py, beside this file
 
 REPO = Path(__file__).resolve().parents[1]
 BRUSH = "lassoed"  # the name of the reference brush the lasso makes
@@ -49,7 +48,7 @@ def main() -> None:
         if shutil.which(tool) is None:
             raise SystemExit(f"{tool} is not installed: apt install chromium chromium-driver")
     start = time.monotonic()
-    with _gloss_serve(Path(args.dag).resolve(), Path(args.store).resolve()) as base:
+    with gloss_serve(Path(args.dag).resolve(), Path(args.store).resolve()) as base:
         browser = _chromium()
         try:
             faces, total = _drive(browser, base, args.mesh, args.fraction)
@@ -66,35 +65,6 @@ def main() -> None:
         tmp.unlink(missing_ok=True)
     print(f"wrote {args.out} ({len(png)} bytes): {faces} of {total} faces of {args.mesh} filled "
           f"from a lasso's brush, {time.monotonic() - start:.0f} s")
-
-
-@contextlib.contextmanager
-def _gloss_serve(dag: Path, store: Path):
-    """`gloss serve` on a free loopback port, until it answers: its base URL; stopped after."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    base = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "serve", "--dag", str(dag),
-                               "--store", str(store), "--port", str(port)], cwd=REPO)
-    try:
-        end = time.monotonic() + 60
-        while True:
-            try:
-                urllib.request.urlopen(f"{base}/api/health", timeout=2)
-                break
-            except OSError:
-                if time.monotonic() > end or server.poll() is not None:
-                    raise SystemExit("gloss serve did not start") from None
-                time.sleep(0.3)
-        yield base
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
 
 
 def _chromium():
