@@ -10,13 +10,13 @@ import trimesh
 
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
+from stages.geometry.patches import vertex_values
 from stages.geometry.raycast import RayCaster, render_gbuffer, render_gbuffers
 from stages.geometry.sampling import (
     face_sampling_weights,
     sample_local_cameras,
     visible_pixel_counts,
 )
-from stages.geometry.patches import vertex_values
 from stages.geometry.texture import render_material, render_materials, sample_texture
 from tests.geometry.render_meshes import grid_plane, load_shared, uv_sphere
 
