@@ -64,6 +64,11 @@ record["redone"] = material_image(obj)
 # a reference from the filled faces in the current texture
 settings.reference_source, settings.brush_name = "texture", "retexture"
 check(bpy.ops.gloss.reference(wait=True))
+# a reference from faces as a view chosen in the View list (the session's views) sees them
+record["face_view_default"] = settings.view
+select(obj, spec["reference_faces"])
+settings.reference_source, settings.brush_name, settings.view = "view", "seen", spec["view"]
+check(bpy.ops.gloss.reference(wait=True))
 # a reference from a rectangle on the view image, and a fill with it
 check(bpy.ops.gloss.load_view())
 image = bpy.data.images[settings.view_image]

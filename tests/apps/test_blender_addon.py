@@ -134,6 +134,7 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
         spec = {"zip": str(zip_path), "server": base, "mesh": "ball", "params": FAST,
                 "reference_faces": [int(f) for f in order[::-1][:40]],
                 "fill_faces": [int(f) for f in order[:60]], "rect": [60, 50, 130, 120],
+                "view": VIEW,
                 "region_fill_faces": [int(f) for f in order[60:90]], "out": str(tmp_path)}
         (tmp_path / "spec.json").write_text(json.dumps(spec))
         env = {**os.environ, "HOME": str(tmp_path / "home"),
@@ -162,11 +163,16 @@ def test_blender_fills_selected_faces_from_a_reference_and_undoes(tmp_path, monk
     assert record["rect"] == spec["rect"]
     assert record["region_filled"][0] == hashlib.sha256(texture).hexdigest()
     assert record["region_filled"][0] != record["filled"][0]
-    assert state["cursor"] == 2 and {"reference", "retexture", "boxed"} <= set(state["brushes"])
+    assert state["cursor"] == 2 and {"reference", "retexture", "seen", "boxed"} <= set(
+        state["brushes"])
     saved = json.loads((store / "sessions" / record["session"] / "session.json").read_text())
     brushes = saved["brushes"]
     assert brushes["reference"]["params"]["source"] == "view"
     assert brushes["retexture"]["params"]["source"] == "mesh"  # From Texture: the texture's
+    assert record["face_view_default"] == "(brush)"  # the DAG's brush view until one is chosen
+    assert brushes["reference"]["params"].get("view") is None  # the DAG's, by default
+    seen = brushes["seen"]["params"]
+    assert seen["view"] == VIEW and seen["source"] == "view"
     assert [(s["brush"], s["faces"]) for s in state["history"]] == [
         ("reference", len(spec["fill_faces"])), ("boxed", len(spec["region_fill_faces"]))]
     # the region's brush has the faces the view's camera sees in the rectangle

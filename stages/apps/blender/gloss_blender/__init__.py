@@ -36,6 +36,11 @@ _MESHES: list[str] = []  # the connected server's mesh ids (the enum's items)
 # the session's views with images, as enum items (id, "id (w x h)", tip); kept here, since
 # Blender needs the strings of dynamic enum items to outlive the items callback
 _VIEWS: list[tuple[str, str, str]] = []
+# the same views as choices for a reference from selected faces, after the DAG's brush view
+BRUSH_VIEW = "(brush)"  # not a view id: the DAG's brush view (Blender drops "" identifiers)
+_FACE_VIEWS: list[tuple[str, str, str]] = [
+    (BRUSH_VIEW, "the DAG's brush view",
+     "the selected faces as the view of the DAG's brush sees them")]
 _DRAW: list = []  # the Image Editor draw handler of the rectangle, while registered
 
 
@@ -50,6 +55,10 @@ def _view_items(self, context):
     return _VIEWS or [("", "(no view image)", "open a session of a DAG with de-lit views")]
 
 
+def _face_view_items(self, context):
+    return _FACE_VIEWS
+
+
 class GlossSettings(bpy.types.PropertyGroup):
     server: bpy.props.StringProperty(name="Server", default="http://127.0.0.1:8765",
                                      description="address gloss serve printed")
@@ -61,9 +70,9 @@ class GlossSettings(bpy.types.PropertyGroup):
                                     description="session brush to fill with (empty: the DAG's)")
     brush_name: bpy.props.StringProperty(name="Name", default="reference",
                                          description="name of the brush to make")
-    view: bpy.props.StringProperty(name="View", default="",
-                                   description="view the reference faces are seen in (empty: "
-                                   "the DAG's brush view)")
+    view: bpy.props.EnumProperty(name="View", items=_face_view_items,
+                                 description="view the reference faces are seen in (one of "
+                                 "the session's views, or the DAG's brush view)")
     reference_source: bpy.props.EnumProperty(
         name="From", default="view",
         items=[("view", "View", "the selected faces as the view sees them"),
@@ -183,8 +192,9 @@ def _fill_params(text: str) -> dict:
 
 
 def _list_views(context, client: Client, sid: str) -> None:
-    """The session's views with images as the View image choices (none where the DAG has no
-    de-lit views: a reference is then made from faces only)."""
+    """The session's views with images as the View image choices and, after the DAG's brush
+    view, as the View choices of a reference from faces (none where the DAG has no de-lit
+    views: a reference is then made from faces as the DAG's brush view sees them)."""
     try:
         views = client.views(sid)
     except ServerError as exc:
@@ -194,7 +204,10 @@ def _list_views(context, client: Client, sid: str) -> None:
     _VIEWS[:] = [(v["id"], f"{v['id']} ({v['width']} x {v['height']})",
                   f"view {v['id']}: its de-lit image, {v['width']} x {v['height']} px")
                  for v in views]
+    _FACE_VIEWS[1:] = [(v, label, f"the selected faces as view {v} sees them")
+                       for v, label, _ in _VIEWS]
     s = _settings(context)
+    s.view = BRUSH_VIEW
     if _VIEWS:
         s.region_view = _VIEWS[0][0]
     s.view_image, s.rect = "", (0, 0, 0, 0)
@@ -415,7 +428,8 @@ class GLOSS_OT_reference(_JobOperator):
         faces = selected_faces(_session_object(context))
         if not faces:
             raise ServerError("no face selected: select the reference faces in Edit Mode")
-        job = client.brush(sid, s.brush_name, faces, s.view or None, s.reference_source)
+        view = None if s.view == BRUSH_VIEW else s.view
+        job = client.brush(sid, s.brush_name, faces, view, s.reference_source)
         s.brush = s.brush_name
         return job
 
