@@ -5,6 +5,8 @@ ray casting.
 (vertex normal, UV and, with a normal map, tangent) once per mesh; `render_gbuffer` casts one ray
 per pixel centre (or s x s per pixel with supersampling), takes positions and depth from the hit
 distance and interpolates the table at the hits. Frames are those of `stages.geometry.cameras`.
+`render_gbuffers` renders many cameras of one size at once (patch cameras: their rays go to
+Embree in bands of whole cameras), bit for bit what `render_gbuffer` gives each.
 
 Per-ray work is channel-major (C, n) and done in bands of rows: numpy broadcasts an (n,) factor
 over (C, n) rows many times faster than over (n, C) columns, and small reused temporaries avoid
