@@ -17,7 +17,12 @@ from stages.geometry.sampling import (
     sample_local_cameras,
     visible_pixel_counts,
 )
-from stages.geometry.texture import render_material, render_materials, sample_texture
+from stages.geometry.texture import (
+    render_material,
+    render_materials,
+    sample_image,
+    sample_texture,
+)
 from tests.geometry.render_meshes import grid_plane, load_shared, uv_sphere
 
 
@@ -303,6 +308,24 @@ def test_materials_of_many_buffers_equal_one_at_a_time(supersample):
     other = render_gbuffer(sphere, cams[0], caster, 5)
     with pytest.raises(ValueError, match="share one supersampling"):
         render_materials([buffers[0], other], albedo)
+
+
+def test_far_lookups_wrap_or_clamp_and_leave_the_others_as_they_are():
+    """Coordinates beyond 2^20 texels are brought near the image first (remap's integer
+    conversion would overflow): a far UV reads the texel its wrap names, a far pixel the edge,
+    and the other lookups of the same call are exactly what they are alone."""
+    rng = np.random.default_rng(3)
+    tex = rng.random((8, 8, 3)).astype(np.float32)
+    near = rng.random((50, 2)).astype(np.float32)
+    far = np.array([[0.25 + 2.0**18, 0.375], [0.625, 0.125 - 2.0**18]], dtype=np.float32)
+    mixed = sample_texture(tex, np.concatenate([near, far]))
+    assert np.array_equal(mixed[:50], sample_texture(tex, near))
+    np.testing.assert_allclose(mixed[50:], sample_texture(tex, [[0.25, 0.375], [0.625, 0.125]]),
+                               atol=1e-6)
+    pixels = np.array([[3.5, 2.5], [1e9, 4.5], [-1e9, 6.5]], dtype=np.float32)
+    got = sample_image(tex, pixels)
+    assert np.array_equal(got[0], sample_image(tex, pixels[:1])[0])
+    np.testing.assert_allclose(got[1:], tex[[4, 6], [7, 0]], atol=1e-6)  # the edge columns
 
 
 def test_render_material_supersampled_averages_subsamples():

@@ -36,8 +36,8 @@ _MESHES: list[str] = []  # the connected server's mesh ids (the enum's items)
 # the session's views with images, as enum items (id, "id (w x h)", tip); kept here, since
 # Blender needs the strings of dynamic enum items to outlive the items callback
 _VIEWS: list[tuple[str, str, str]] = []
-# the same views as choices for a reference from selected faces, after the DAG's brush view
 BRUSH_VIEW = "(brush)"  # not a view id: the DAG's brush view (Blender drops "" identifiers)
+# the same views as choices for a reference from selected faces, after the DAG's brush view
 _FACE_VIEWS: list[tuple[str, str, str]] = [
     (BRUSH_VIEW, "the DAG's brush view",
      "the selected faces as the view of the DAG's brush sees them")]
