@@ -11,12 +11,14 @@ evaluate report's figure side by side; default <store>/views/<dag>/opposite_side
 Methods: gloss and its two ablations (gloss_no_geometry, gloss_per_patch_attention, on the
 meshes the DAG runs them for), and the baselines of stages.baselines.registry: UV-space Telea,
 FSR and nearest known texel, the mean known colour, geometry_nn (each unseen patch copies the
-known patch of nearest geometry) and surface_knn (each unseen texel the mean colour of the known
-texels of nearest curvature and occlusion). An ablation is compared with gloss on its own
-meshes. Beside them each mesh's ground truth scored as a method on swd (`truth_swd`: what a
-perfect completion would score, since swd compares with the known patches, not the truth), and
-a verdict line naming the methods that score below it. The last line is one JSON object mapping
-each method to its mean swd, ssim_unseen and psnr_unseen (and how many meshes it ran on).
+known patch of nearest geometry), surface_knn (each unseen texel the mean colour of the known
+texels of nearest curvature and occlusion) and surface_kriging (the same plus its residual on
+the known texels kriged into the unseen ones beside them). An ablation is compared with gloss
+on its own meshes. Beside them each mesh's ground truth scored as a method on swd
+(`truth_swd`: what a perfect completion would score, since swd compares with the known patches,
+not the truth), and a verdict line naming the methods that score below it. The last line is one
+JSON object mapping each method to its mean swd, ssim_unseen and psnr_unseen (and how many
+meshes it ran on).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ sys.path.insert(0, str(REPO))
 from stages.metrics.ranking import BETTER  # noqa: E402
 
 METHODS = ("gloss", "gloss_no_geometry", "gloss_per_patch_attention", "telea", "fsr", "nearest",
-           "mean_colour", "geometry_nn", "surface_knn")
+           "mean_colour", "geometry_nn", "surface_knn", "surface_kriging")
 ABLATIONS = ("gloss_no_geometry", "gloss_per_patch_attention")
 UV_BASELINES = ("telea", "fsr", "nearest")
 KEYS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite", "psnr_opposite")

@@ -2,7 +2,7 @@
 # procedural meshes with strong geometric self-similarity and the bundled fish, each a
 # 1000-step fine-tune of the shipped base model, completed from one test view and evaluated
 # against the baselines (UV-space Telea, FSR, nearest texel; mean colour; geometry_nn;
-# surface_knn); the two model ablations (no geometry conditioning, per-patch attention), each
+# surface_knn; surface_kriging); the two model ablations (no geometry conditioning, per-patch attention), each
 # fine-tuned from its own base, on the urchin and the cylinder. 44-65 minutes on 2 CPU cores.
 name: benchmark
 seed: 0

@@ -5,8 +5,10 @@ On the same test view (its partial texture is what every method starts from): th
 (`complete_no_geometry`, `complete_per_patch`), and the baselines of `stages.baselines.registry`
 computed here: UV-space OpenCV Telea, FSR_FAST and nearest known texel, the mean known colour,
 geometry_nn (each unseen patch copies the known patch of nearest local geometry; its cameras are
-seeded from the run's seed) and surface_knn (each unseen texel takes the mean colour of the
-known texels of nearest curvature and occlusion). Metrics (stages/metrics/protocol.py):
+seeded from the run's seed), surface_knn (each unseen texel takes the mean colour of the known
+texels of nearest curvature and occlusion) and surface_kriging (surface_knn plus what it leaves
+unexplained on the known texels, kriged into the unseen texels beside them). Metrics
+(stages/metrics/protocol.py):
 patch-distribution distance over unseen regions (swd; swd_gt against ground truth;
 truth_swd, the ground truth's own swd: what a perfect completion scores), SSIM/PSNR
 over unseen texels and from the side opposite the test view, and the error on the known region;
@@ -25,9 +27,10 @@ from pydantic import Field
 
 from pipeline import Context, ExternalPath, Input, Params, stage
 
-BaselineName = Literal["telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn"]
+BaselineName = Literal["telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn",
+                       "surface_kriging"]
 BASELINES: tuple[BaselineName, ...] = ("telea", "fsr", "nearest", "mean_colour", "geometry_nn",
-                                       "surface_knn")
+                                       "surface_knn", "surface_kriging")
 TABLE_METRICS = ("swd", "swd_gt", "ssim_unseen", "psnr_unseen", "ssim_opposite",
                  "psnr_opposite", "known_error")
 
@@ -36,7 +39,8 @@ class EvaluateParams(Params):
     baselines: tuple[BaselineName, ...] = Field(
         BASELINES, description="baselines computed on the same view (stages.baselines.registry): "
         "UV-space Telea, FSR, nearest texel; mean known colour; geometry-matched patch copy; "
-        "mean of the known texels of nearest curvature and occlusion")
+        "mean of the known texels of nearest curvature and occlusion; the same plus its "
+        "residual on the known texels kriged into the unseen ones")
     patches: int = Field(100, ge=4, description="patch cameras per region (paper: ~100)")
     patch_resolution: int = Field(256, ge=32, le=1024, description="patch side (paper: 256)")
     fsr_max_size: int = Field(512, ge=64, le=2048, description="FSR runs at most at this size")
@@ -101,7 +105,8 @@ def evaluate(ctx: Context[EvaluateParams]) -> None:
     surface = SurfaceData(mesh, raster)
     options = {"fsr": {"max_size": p.fsr_max_size},
                "geometry_nn": {"rng": np.random.default_rng(ctx.seed), "caster": caster},
-               "surface_knn": {"rng": np.random.default_rng(ctx.seed)}}
+               "surface_knn": {"rng": np.random.default_rng(ctx.seed)},
+               "surface_kriging": {"rng": np.random.default_rng(ctx.seed)}}
     with ThreadPoolExecutor(1) as beside:  # FSR holds one core for seconds, without the GIL
         fsr = (beside.submit(METHODS["fsr"], texture, known, surface, **options["fsr"])
                if "fsr" in p.baselines else None)

@@ -76,7 +76,29 @@ def surface_knn_fill(
         features = texel_features(surface, surface_features(surface.mesh, rng))
         out[target] = _knn_mean(features, texture, source, features[target], k)
         filled |= target
-    return keep_known(texture, known, _pad(out, filled))
+    return keep_known(texture, known, pad_filled(out, filled))
+
+
+def surface_knn_fit(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *,
+                    rng: np.random.Generator, k: int = 128) -> np.ndarray:
+    """The regression's prediction at every mapped texel, the known ones included (each known
+    texel among its own k neighbours: an in-sample fit, whose residual on the known texels is
+    what `stages.baselines.surface_kriging` carries into the unseen ones).
+
+    texture, known, surface, rng, k : as `surface_knn_fill`
+    returns : (T, T, 3) float64, 0 at unmapped texels
+    """
+    texture, known = check_inputs(texture, known, surface)
+    _check_k(k)
+    mapped = surface.mapped
+    source = known & mapped
+    if not source.any():
+        raise ValueError("no known texel is mapped: the surface regression fits on known texels "
+                         "some face maps to")
+    features = texel_features(surface, surface_features(surface.mesh, rng))
+    out = np.zeros(texture.shape, dtype=np.float64)
+    out[mapped] = _knn_mean(features, texture, source, features[mapped], k)
+    return out
 
 
 def held_out_prior(
@@ -174,6 +196,6 @@ def _knn_mean(features: np.ndarray, texture: np.ndarray, source: np.ndarray,
     return out
 
 
-def _pad(out: np.ndarray, filled: np.ndarray) -> np.ndarray:
+def pad_filled(out: np.ndarray, filled: np.ndarray) -> np.ndarray:
     """Texels outside `filled` copy the nearest filled one (`nearest_known`)."""
     return out if filled.all() else np.where(filled[..., None], out, nearest_known(out, filled))

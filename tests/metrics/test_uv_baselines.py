@@ -2,7 +2,9 @@
 back bit for bit, every texel is filled from known texels only, bad inputs say what to do), the
 UV-space inpaintings continue a smooth texture, mean_colour is the exact mean, and geometry_nn
 and surface_knn recover a texture that follows the geometry far better than the mean or the
-nearest texel; surface_knn's held-out prior never lets a known texel see its own block."""
+nearest texel; surface_knn's held-out prior never lets a known texel see its own block;
+surface_kriging's covariance fit and kriging recover a sampled field and carry the texture on
+across the edge of the known region."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from stages import evaluate
 from stages.apps.shrink import held_out_weight, predictability, shrink_toward_mean
@@ -19,6 +22,15 @@ from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
 from stages.baselines.surface import SurfaceData, surface_data
 from stages.baselines.surface_knn import held_out_prior, surface_knn_fill, texel_features
+from stages.baselines.surface_kriging import (
+    NUGGET_FLOOR,
+    REACH,
+    Covariance,
+    continuation,
+    fit_covariance,
+    krige,
+    surface_kriging_fill,
+)
 from stages.baselines.uv_inpaint import fsr_fill, nearest_fill, nearest_known
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
@@ -34,11 +46,11 @@ UV_SPACE = ("telea", "fsr", "nearest")
 
 
 def _options(name: str, seed: int = 0) -> dict:
-    """Options a contract test passes: geometry_nn (fewer cameras, for speed) and surface_knn
-    need a generator."""
+    """Options a contract test passes: geometry_nn (fewer cameras, for speed), surface_knn and
+    surface_kriging need a generator."""
     if name == "geometry_nn":
         return {"rng": np.random.default_rng(seed), "sources": 64, "density": 2.0}
-    if name == "surface_knn":
+    if name in ("surface_knn", "surface_kriging"):
         return {"rng": np.random.default_rng(seed)}
     return {}
 
@@ -121,9 +133,10 @@ def _psnr(a: np.ndarray, b: np.ndarray, where: np.ndarray) -> float:
 # -- the registry ----------------------------------------------------------------------------
 
 
-def test_registry_lists_all_six_and_evaluate_computes_them_by_default():
+def test_registry_lists_all_seven_and_evaluate_computes_them_by_default():
     names = tuple(BASELINES)
-    assert names == ("telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn")
+    assert names == ("telea", "fsr", "nearest", "mean_colour", "geometry_nn", "surface_knn",
+                     "surface_kriging")
     assert names == evaluate.BASELINES
     assert typing.get_args(evaluate.BaselineName) == names
     assert evaluate.EvaluateParams().baselines == names
@@ -453,3 +466,85 @@ def test_shrink_toward_mean_keeps_known_texels_and_scales_the_rest(bumps):
     for bad in (-0.1, 1.5):
         with pytest.raises(ValueError, match=r"shrink weight must be in \[0, 1\]"):
             shrink_toward_mean(completed, bumps.known, bumps.surface.mapped, bad)
+
+
+# -- surface_kriging -------------------------------------------------------------------------
+
+
+def _exponential_field(points: np.ndarray, length: float, sill: float, nugget: float,
+                       rng: np.random.Generator, channels: int = 3) -> np.ndarray:
+    """(n, channels) samples of a zero-mean field of covariance sill exp(-d / length) plus
+    white noise of variance nugget (Cholesky of the exact covariance)."""
+    d = np.linalg.norm(points[:, None] - points[None], axis=-1)
+    chol = np.linalg.cholesky(sill * np.exp(-d / length) + 1e-9 * np.eye(len(points)))
+    smooth = chol @ rng.standard_normal((len(points), channels))
+    return smooth + np.sqrt(nugget) * rng.standard_normal((len(points), channels))
+
+
+def test_fit_covariance_recovers_the_length_and_the_white_share_of_a_field():
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.random((1500, 2)), np.zeros(1500)])
+    values = _exponential_field(points, 0.05, 0.04, 0.006, rng)
+    fitted = fit_covariance(points, values, np.random.default_rng(1))
+    assert 0.03 < fitted.length < 0.08, fitted
+    assert 0.025 < fitted.sill < 0.055 and 0.002 < fitted.nugget < 0.012, fitted
+    # pure white noise: no spatial part beyond the floor's share
+    white = fit_covariance(points, rng.standard_normal((1500, 3)), np.random.default_rng(1))
+    assert white.sill <= (1 - NUGGET_FLOOR) * 1.2 and white.nugget >= NUGGET_FLOOR * 0.8
+    assert white.sill < 0.3 * (white.sill + white.nugget), white
+    assert fit_covariance(points, np.zeros((1500, 3)), rng).sill == 0.0
+    # three texels far apart: no distance has pairs enough to fit a length on
+    apart = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0]])
+    assert fit_covariance(apart, np.eye(3), rng) == Covariance(1.0, 0.0, 1.0 / 3.0)
+    with pytest.raises(ValueError, match=">= 2 points and one residual row per point"):
+        fit_covariance(points[:1], values[:1], rng)
+
+
+def test_krige_interpolates_the_known_points_and_leaves_far_targets_at_zero():
+    rng = np.random.default_rng(2)
+    points = rng.random((400, 3)) * [1.0, 1.0, 0.0]
+    values = rng.standard_normal((400, 2))
+    exact = Covariance(length=0.2, sill=1.0, nugget=1e-8)
+    np.testing.assert_allclose(krige(points, values, points[:50], exact), values[:50],
+                               atol=1e-4)
+    reach = REACH * exact.length
+    far = np.array([[0.5, 0.5, reach + 0.01], [0.5, 0.5, 5.0]])
+    assert (krige(points, values, far, exact) == 0.0).all()
+    # a little beyond the points, the value fades toward the mean (0) with the distance
+    near = krige(points, values, np.array([[0.5, 0.5, 0.05], [0.5, 0.5, 0.4]]), exact)
+    assert 0.0 < np.abs(near[1]).max() < np.abs(near[0]).max()
+    assert (krige(points, values, points[:5], exact._replace(sill=0.0)) == 0.0).all()
+    one = krige(points, values, points[:5], exact, k=1)  # one neighbour: its value, scaled
+    np.testing.assert_allclose(one, values[:5], atol=1e-6)
+    with pytest.raises(ValueError, match="krige needs k >= 1"):
+        krige(points, values, points[:5], exact, k=0)
+
+
+def test_surface_kriging_continues_the_texture_across_the_edge_of_the_known_region(bumps):
+    """Colour = the convexity law + a smooth field of position: surface_knn recovers the law and
+    restarts from it at the edge; the kriged residual carries the field on beside the edge."""
+    positions = interpolate(bumps.surface.raster, bumps.surface.mesh.vertices)
+    x, y, z = np.moveaxis(positions, -1, 0)
+    field = 0.15 * np.sin(15.0 * x + 1.0)[..., None] * np.stack(
+        [np.cos(6.0 * y), np.cos(5.0 * z + 0.5), np.ones_like(y)], axis=-1)
+    truth = np.clip(bumps.truth + field, 0.0, 1.0).astype(np.float32)
+    partial = np.where(bumps.known[..., None], truth, np.nan).astype(np.float32)
+    knn = surface_knn_fill(partial, bumps.known, bumps.surface, rng=np.random.default_rng(0))
+    kriged = surface_kriging_fill(partial, bumps.known, bumps.surface,
+                                  rng=np.random.default_rng(0))
+    gap, _ = cKDTree(positions[bumps.known]).query(positions[bumps.unseen])
+    beside = np.zeros_like(bumps.unseen)
+    beside[bumps.unseen] = gap < 0.05
+    assert 0.05 < beside.sum() / bumps.unseen.sum() < 0.3
+    gain = _psnr(kriged, truth, beside) - _psnr(knn, truth, beside)
+    assert gain > 1.2, gain  # 1.6 dB here, 3.3 dB within 0.03 of the edge
+    assert _psnr(kriged, truth, bumps.unseen) > _psnr(knn, truth, bumps.unseen) + 0.05
+    # the correction is what continuation returns, and nothing where nothing is unseen
+    correction, fitted = continuation(partial, bumps.known, bumps.surface,
+                                      rng=np.random.default_rng(0))
+    assert fitted is not None and fitted.sill > 0
+    assert (correction[~bumps.unseen] == 0).all() and np.abs(correction[beside]).mean() > 0.01
+    everything = bumps.surface.mapped | bumps.known
+    none, nothing = continuation(np.nan_to_num(truth), everything, bumps.surface,
+                                 rng=np.random.default_rng(0))
+    assert nothing is None and not none.any()
