@@ -30,7 +30,11 @@ shrunk and coverage.json says why (`shrink_skipped`). Last, `detail: geometry_nn
 default) puts back the fine detail the averaging takes out, from a geometry_nn copy of the known
 texture, scaled to the known texels' detail energy (`stages.apps.detail`; coverage.json's
 `detail_gain`; on the benchmark -0.07 dB, -0.015 SSIM and -0.078 SWD on the means, every
-mesh's SWD against the truth lower); `detail: none` keeps the averaged completion.
+mesh's SWD against the truth lower); `detail: none` keeps the averaged completion. Last of all,
+`continuation: kriging` (the default) adds what the `surface_knn` regression leaves unexplained
+on the known texels, kriged into the unseen texels beside them (`stages.baselines.
+surface_kriging`; coverage.json's `continuation` holds the fitted covariance), so the texture
+goes on across the view's edge instead of restarting from the regression there.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -110,6 +114,10 @@ class CompleteParams(Params):
         "averaged completion's")
     detail_sigma: float = Field(2.0, gt=0.0, description="texels: the detail is what a "
                                 "Gaussian of this std removes")
+    continuation: Literal["none", "kriging"] = Field(
+        "kriging", description="last, add to the texels not known what the surface regression "
+        "leaves unexplained on the known texels, kriged into the unseen texels beside them "
+        "(stages.baselines.surface_kriging), so the texture goes on across the view's edge")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
 
 
@@ -157,6 +165,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.baselines.geometry_nn import geometry_nn_fill
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
+    from stages.baselines.surface_kriging import continuation
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.mesh_artifact import load_prepared
@@ -273,12 +282,21 @@ def complete(ctx: Context[CompleteParams]) -> None:
                                          texels.mapped, sigma=p.detail_sigma)
         result = result._replace(texture=detailed)
         ctx.log.info("detail from geometry_nn: gain %.3f", gain)
+    kriged = None
+    if p.continuation == "kriging":
+        correction, kriged = continuation(texture, alpha > 0, surface,
+                                          rng=np.random.default_rng([ctx.seed, 6]))
+        result = result._replace(texture=np.where(
+            (texels.mapped & (alpha <= 0))[..., None],
+            np.clip(result.texture + correction, 0.0, 1.0), result.texture).astype(np.float32))
+        ctx.log.info("continuation: %s", kriged)
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
                 "prior": "none" if not model.config.geometry_prior else p.prior,
-                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gain": gain}
+                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gain": gain,
+                "continuation": None if kriged is None else kriged._asdict()}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

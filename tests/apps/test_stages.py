@@ -24,8 +24,9 @@ from tests.runstage import run_stage
 SIZE = 64  # texture side
 FAST = {"steps": 4, "sync_steps": 2, "renoise_steps": 3}
 # The tiny models predict no better than the mean colour, so the default shrinkage (`model`)
-# would make every completion that mean: the tests of the passes and priors turn it off.
-PLAIN = {**FAST, "shrink": "none", "detail": "none"}
+# would make every completion that mean: the tests of the passes and priors turn it off, and
+# the tests of one post-process turn the others off.
+PLAIN = {**FAST, "shrink": "none", "detail": "none", "continuation": "none"}
 
 
 def _run(stage, params, inputs: dict, tmp: Path, name: str, seed: int = 7) -> dict[str, Path]:
@@ -106,7 +107,7 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
         upstream, tiny_model_folder, tmp_path, shrink):
     inputs, mesh = upstream
     done = _complete_each(inputs, tiny_model_folder, tmp_path, "shrink", ("none", shrink),
-                          detail="none", **FAST)
+                          detail="none", continuation="none", **FAST)
     weight = done[shrink].coverage["shrink_weight"]
     # below 1 (the scene's texture does not follow curvature, and the tiny model predicts it
     # no better than the mean), so the check bites
@@ -133,7 +134,7 @@ def test_complete_detail_adds_fine_detail_to_the_new_texels_only(upstream, tiny_
     # with the default shrinkage, the tiny model's completion is close to the flat mean colour:
     # less fine detail than the known texels have, so the transfer has something to add
     done = _complete_each(inputs, tiny_model_folder, tmp_path, "detail", ("none", "geometry_nn"),
-                          **FAST)
+                          continuation="none", **FAST)
     gain = done["geometry_nn"].coverage["detail_gain"]
     assert done["none"].coverage["detail_gain"] is None and 0.0 < gain <= 1.0, gain
     mapped = texel_map(mesh, SIZE).mapped
@@ -147,6 +148,35 @@ def test_complete_detail_adds_fine_detail_to_the_new_texels_only(upstream, tiny_
               for m, t in (("none", plain), ("geometry_nn", detailed))}
     assert energy["geometry_nn"] > 1.5 * energy["none"], energy
     assert np.abs(plain - detailed)[new].mean() > 1e-3
+
+
+def test_complete_continuation_adds_the_kriged_residual_to_the_new_texels_only(
+        upstream, tiny_model_folder, tmp_path):
+    from stages.apps.coverage import texel_map
+    from stages.baselines.surface import SurfaceData
+    from stages.baselines.surface_kriging import continuation
+
+    inputs, mesh = upstream
+    done = _complete_each(inputs, tiny_model_folder, tmp_path, "continuation",
+                          ("none", "kriging"), shrink="none", detail="none", **FAST)
+    fitted = done["kriging"].coverage["continuation"]
+    assert done["none"].coverage["continuation"] is None
+    assert set(fitted) == {"length", "sill", "nugget"} and fitted["length"] > 0
+    assert fitted["sill"] > 0 and fitted["nugget"] > 0
+    raster = texel_map(mesh, SIZE).raster
+    partial = inputs["partial_textures"] / "view-0002"
+    texture = read_image(partial / "texture.png")[..., :3]
+    alpha = read_image(partial / "alpha.png", srgb=False)[..., 0]
+    plain, continued = done["none"].albedo, done["kriging"].albedo
+    known, mapped = alpha > 0, raster.mask
+    assert np.abs(plain - continued)[known | ~mapped].max() < 1e-4  # 16-bit PNG rounding
+    # the same completion underneath, plus the correction the stage's generator makes
+    correction, _ = continuation(texture, known, SurfaceData(mesh, raster),
+                                 rng=np.random.default_rng([7, 6]))
+    new = mapped & ~known
+    np.testing.assert_allclose(continued[new], np.clip(plain[new] + correction[new], 0, 1),
+                               atol=2e-4)
+    assert np.abs(correction[new]).mean() > 1e-3
 
 
 def test_complete_skips_the_shrink_and_says_why_when_the_held_out_pass_cannot_run(
