@@ -26,15 +26,19 @@ benchmark 1 on the cylinder and the urchin, 0.65 on the fish, 0.83 on the torus:
 4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
 (cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
 Where too little of the view is left for the held-out pass to sample a brush, nothing is
-shrunk and coverage.json says why (`shrink_skipped`). Last, `detail: geometry_nn` (the
-default) puts back the fine detail the averaging takes out, from a geometry_nn copy of the known
-texture, scaled to the known texels' detail energy (`stages.apps.detail`; coverage.json's
-`detail_gain`; on the benchmark -0.07 dB, -0.015 SSIM and -0.078 SWD on the means, every
-mesh's SWD against the truth lower); `detail: none` keeps the averaged completion. Last of all,
-`continuation: kriging` (the default) adds what the `surface_knn` regression leaves unexplained
-on the known texels, kriged into the unseen texels beside them (`stages.baselines.
-surface_kriging`; coverage.json's `continuation` holds the fitted covariance), so the texture
-goes on across the view's edge instead of restarting from the regression there.
+shrunk and coverage.json says why (`shrink_skipped`). Then `continuation: kriging` (the
+default) adds what the `surface_knn` regression leaves unexplained on the known texels, kriged
+into the unseen texels beside them (`stages.baselines.surface_kriging`; coverage.json's
+`continuation` holds the fitted covariance), so the texture goes on across the view's edge
+instead of restarting from the regression there. Last, `detail: surface_kriging` (the default)
+puts back part of the detail the averaging takes out, band by band (one band per Gaussian
+scale of `detail_scales`), from the regression kriging fill, whose detail follows the
+geometry: each band's energy in the new texels moves `detail_strength` of the way to the known
+texels' (`stages.apps.detail`; coverage.json's `detail_gains`). On the benchmark's
+completions, against the former single-band geometry_nn detail, strength 0.5 gave -0.08 dB,
++0.000 SSIM and -0.038 SWD on the means (0.35: -0.04 dB, -0.027 SWD; 0.65: -0.13 dB, -0.042
+SWD); `detail: geometry_nn` takes the bands from a copy of known patches instead (at 0.5:
+-0.13 dB, -0.008 SSIM, -0.026 SWD), `none` keeps the averaged completion.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
@@ -49,7 +53,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from pipeline import Context, ExternalPath, Input, Params, Resources, stage
 
@@ -108,17 +112,31 @@ class CompleteParams(Params):
         "well this mesh's colour is predicted on known texels held out: by the surface_knn "
         "regression (spatial-block cross-validation) or by one more completion pass with one "
         "fold of the known region hidden (stages.apps.shrink)")
-    detail: Literal["none", "geometry_nn"] = Field(
-        "geometry_nn", description="add the fine detail of a geometry_nn copy to the texels not "
-        "known, scaled to the known texels' detail energy (stages.apps.detail), or keep the "
-        "averaged completion's")
-    detail_sigma: float = Field(2.0, gt=0.0, description="texels: the detail is what a "
-                                "Gaussian of this std removes")
+    detail: Literal["none", "surface_kriging", "geometry_nn"] = Field(
+        "surface_kriging", description="last, add to the texels not known the detail of a donor "
+        "texture, band by band, toward the known texels' band energy (stages.apps.detail): "
+        "the surface_kriging regression's (it follows the geometry), a geometry_nn copy's (the "
+        "known texture's own detail), or none (the averaged completion)")
+    detail_scales: list[float] = Field(
+        [1.0, 2.0, 4.0, 8.0], min_length=1, description="texels: increasing Gaussian stds, "
+        "one detail band each (the finest is what a blur of the first removes)")
+    detail_strength: float = Field(
+        0.5, ge=0.0, le=1.0, description="share of each band's missing energy the detail puts "
+        "back: 0 keeps the averaged completion (best PSNR), 1 the known texels' energy (best "
+        "patch statistics)")
     continuation: Literal["none", "kriging"] = Field(
-        "kriging", description="last, add to the texels not known what the surface regression "
+        "kriging", description="add to the texels not known what the surface regression "
         "leaves unexplained on the known texels, kriged into the unseen texels beside them "
         "(stages.baselines.surface_kriging), so the texture goes on across the view's edge")
     device: str = Field("cpu", description="torch device of the model, e.g. 'cuda'")
+
+    @field_validator("detail_scales")
+    @classmethod
+    def _increasing(cls, scales: list[float]) -> list[float]:
+        if min(scales) <= 0 or scales != sorted(set(scales)):
+            raise ValueError(f"detail_scales must be increasing positive texels, e.g. "
+                             f"[1, 2, 4, 8]; got {scales}")
+        return scales
 
 
 @stage(
@@ -165,7 +183,7 @@ def complete(ctx: Context[CompleteParams]) -> None:
     from stages.baselines.geometry_nn import geometry_nn_fill
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
-    from stages.baselines.surface_kriging import continuation
+    from stages.baselines.surface_kriging import regression_kriging
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.mesh_artifact import load_prepared
@@ -274,29 +292,31 @@ def complete(ctx: Context[CompleteParams]) -> None:
     if weight is not None:
         result = result._replace(
             texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
-    gain = None
-    if p.detail == "geometry_nn":
-        donor = geometry_nn_fill(texture, alpha > 0, surface, caster=caster,
-                                 rng=np.random.default_rng([ctx.seed, 5]))
-        detailed, gain = transfer_detail(result.texture, donor, texture, alpha > 0,
-                                         texels.mapped, sigma=p.detail_sigma)
-        result = result._replace(texture=detailed)
-        ctx.log.info("detail from geometry_nn: gain %.3f", gain)
-    kriged = None
+    known, new, kriged = alpha > 0, texels.mapped & (alpha <= 0), None
+    if p.continuation == "kriging" or p.detail == "surface_kriging":
+        regression, correction, kriged = regression_kriging(
+            texture, known, surface, rng=np.random.default_rng([ctx.seed, 6]))
     if p.continuation == "kriging":
-        correction, kriged = continuation(texture, alpha > 0, surface,
-                                          rng=np.random.default_rng([ctx.seed, 6]))
         result = result._replace(texture=np.where(
-            (texels.mapped & (alpha <= 0))[..., None],
-            np.clip(result.texture + correction, 0.0, 1.0), result.texture).astype(np.float32))
+            new[..., None], np.clip(result.texture + correction, 0.0, 1.0),
+            result.texture).astype(np.float32))
         ctx.log.info("continuation: %s", kriged)
+    gains = None
+    if p.detail != "none":
+        donor = regression if p.detail == "surface_kriging" else geometry_nn_fill(
+            texture, known, surface, caster=caster, rng=np.random.default_rng([ctx.seed, 5]))
+        detailed, gains = transfer_detail(result.texture, donor, texture, known, texels.mapped,
+                                          scales=p.detail_scales, strength=p.detail_strength)
+        result = result._replace(texture=detailed)
+        ctx.log.info("detail from %s: gains %s", p.detail, np.round(gains, 3).tolist())
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
                 "prior": "none" if not model.config.geometry_prior else p.prior,
-                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gain": gain,
-                "continuation": None if kriged is None else kriged._asdict()}
+                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gains": gains,
+                "continuation": (None if kriged is None or p.continuation == "none"
+                                 else kriged._asdict())}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

@@ -20,7 +20,8 @@ with no learning:
    as given, unmapped texels padded (`surface_knn`'s padding).
 
 `continuation` returns step 4 as a texture: `complete`'s `continuation: kriging` adds it to the
-model's completion. Keeps the baseline contract of `stages.baselines.surface`.
+model's completion, and `regression_kriging` gives it with the fill (`complete`'s detail donor)
+from one fit. `surface_kriging_fill` keeps the baseline contract of `stages.baselines.surface`.
 """
 
 from __future__ import annotations
@@ -157,6 +158,24 @@ def continuation(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *
     return correction, covariance
 
 
+def regression_kriging(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *,
+                       rng: np.random.Generator, k: int = 32
+                       ) -> tuple[np.ndarray, np.ndarray, Covariance | None]:
+    """Steps 1-5 from one regression fit: (the fill, `continuation`'s correction, its
+    covariance).
+
+    texture : (T, T, 3) float, known : (T, T) bool, surface : `SurfaceData` (T, T)
+    rng     : as `continuation`; k : known texels per kriged texel
+    returns : ((T, T, 3) fill of the texture's dtype, (T, T, 3) float32, Covariance or None)
+    """
+    texture, known = check_inputs(texture, known, surface)
+    fit = surface_knn_fit(texture, known, surface, rng=rng)
+    correction, covariance = continuation(texture, known, surface, rng=rng, k=k, fit=fit)
+    out = np.where(known[..., None], texture, np.clip(fit + correction, 0.0, 1.0))
+    fill = keep_known(texture, known, pad_filled(out, known | surface.mapped))
+    return fill, correction, covariance
+
+
 def surface_kriging_fill(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *,
                          rng: np.random.Generator, k: int = 32) -> np.ndarray:
     """Complete a texture by regression kriging (step 5 of the module docstring).
@@ -165,9 +184,4 @@ def surface_kriging_fill(texture: np.ndarray, known: np.ndarray, surface: Surfac
     rng     : as `continuation`; k : known texels per kriged texel
     returns : (T, T, 3) texture's dtype
     """
-    texture, known = check_inputs(texture, known, surface)
-    fit = surface_knn_fit(texture, known, surface, rng=rng)
-    correction, _ = continuation(texture, known, surface, rng=rng, k=k, fit=fit)
-    mapped = surface.mapped
-    out = np.where(known[..., None], texture, np.clip(fit + correction, 0.0, 1.0))
-    return keep_known(texture, known, pad_filled(out, known | mapped))
+    return regression_kriging(texture, known, surface, rng=rng, k=k)[0]

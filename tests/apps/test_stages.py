@@ -125,29 +125,38 @@ def test_complete_shrink_moves_only_the_new_texels_toward_the_mean_by_its_weight
     np.testing.assert_allclose(shrunk[new], mean + weight * (plain[new] - mean), atol=2e-4)
 
 
-def test_complete_detail_adds_fine_detail_to_the_new_texels_only(upstream, tiny_model_folder,
-                                                               tmp_path):
+@pytest.mark.parametrize("donor", ["surface_kriging", "geometry_nn"])
+def test_complete_detail_adds_detail_to_the_new_texels_only(upstream, tiny_model_folder,
+                                                            tmp_path, donor):
     from stages.apps.coverage import texel_map
-    from stages.apps.detail import high_pass
+    from stages.apps.detail import bands
 
     inputs, mesh = upstream
     # with the default shrinkage, the tiny model's completion is close to the flat mean colour:
-    # less fine detail than the known texels have, so the transfer has something to add
-    done = _complete_each(inputs, tiny_model_folder, tmp_path, "detail", ("none", "geometry_nn"),
+    # less detail than the known texels have, so the transfer has something to add
+    done = _complete_each(inputs, tiny_model_folder, tmp_path, "detail", ("none", donor),
                           continuation="none", **FAST)
-    gain = done["geometry_nn"].coverage["detail_gain"]
-    assert done["none"].coverage["detail_gain"] is None and 0.0 < gain <= 1.0, gain
+    gains = done[donor].coverage["detail_gains"]
+    assert done["none"].coverage["detail_gains"] is None
+    assert len(gains) == 4 and all(0.0 <= g <= 1.0 for g in gains) and max(gains) > 0, gains
     mapped = texel_map(mesh, SIZE).mapped
     known = read_image(inputs["partial_textures"] / "view-0002" / "alpha.png",
                        srgb=False)[..., 0] > 0.5
-    plain, detailed = done["none"].albedo, done["geometry_nn"].albedo
+    plain, detailed = done["none"].albedo, done[donor].albedo
     new = ~known & mapped
     assert np.abs(plain - detailed)[known | ~mapped].max() < 1e-4  # 16-bit PNG rounding
-    # the same completion underneath, with more fine detail in the new texels
-    energy = {m: float((high_pass(t, mapped, 2.0)[new] ** 2).mean())
-              for m, t in (("none", plain), ("geometry_nn", detailed))}
-    assert energy["geometry_nn"] > 1.5 * energy["none"], energy
+    # the same completion underneath, with more detail in the new texels
+    energy = {m: sum(float((b[new] ** 2).mean()) for b in bands(t, mapped, (1, 2, 4, 8)))
+              for m, t in (("none", plain), (donor, detailed))}
+    assert energy[donor] > 1.5 * energy["none"], energy
     assert np.abs(plain - detailed)[new].mean() > 1e-3
+
+
+def test_complete_refuses_detail_scales_that_do_not_increase():
+    with pytest.raises(ValueError, match="detail_scales must be increasing positive texels"):
+        CompleteParams(detail_scales=[4, 2])
+    with pytest.raises(ValueError, match="detail_scales must be increasing positive texels"):
+        CompleteParams(detail_scales=[0, 2])
 
 
 def test_complete_continuation_adds_the_kriged_residual_to_the_new_texels_only(

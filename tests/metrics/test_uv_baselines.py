@@ -29,6 +29,7 @@ from stages.baselines.surface_kriging import (
     continuation,
     fit_covariance,
     krige,
+    regression_kriging,
     surface_kriging_fill,
 )
 from stages.baselines.uv_inpaint import fsr_fill, nearest_fill, nearest_known
@@ -544,6 +545,11 @@ def test_surface_kriging_continues_the_texture_across_the_edge_of_the_known_regi
                                       rng=np.random.default_rng(0))
     assert fitted is not None and fitted.sill > 0
     assert (correction[~bumps.unseen] == 0).all() and np.abs(correction[beside]).mean() > 0.01
+    # one fit gives both (complete's detail donor and its continuation), as the two calls do
+    fill, same, covariance = regression_kriging(partial, bumps.known, bumps.surface,
+                                                rng=np.random.default_rng(0))
+    assert np.array_equal(fill, kriged) and np.array_equal(same, correction)
+    assert covariance == fitted
     everything = bumps.surface.mapped | bumps.known
     none, nothing = continuation(np.nan_to_num(truth), everything, bumps.surface,
                                  rng=np.random.default_rng(0))
