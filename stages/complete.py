@@ -34,11 +34,12 @@ instead of restarting from the regression there. Last, `detail: surface_kriging`
 puts back part of the detail the averaging takes out, band by band (one band per Gaussian
 scale of `detail_scales`), from the regression kriging fill, whose detail follows the
 geometry: each band's energy in the new texels moves `detail_strength` of the way to the known
-texels' (`stages.apps.detail`; coverage.json's `detail_gains`). On the benchmark's
-completions, against the former single-band geometry_nn detail, strength 0.5 gave -0.08 dB,
-+0.000 SSIM and -0.038 SWD on the means (0.35: -0.04 dB, -0.027 SWD; 0.65: -0.13 dB, -0.042
-SWD); `detail: geometry_nn` takes the bands from a copy of known patches instead (at 0.5:
--0.13 dB, -0.008 SSIM, -0.026 SWD), `none` keeps the averaged completion.
+texels' (`stages.apps.detail`; coverage.json's `detail_gains`). On the benchmark (a fresh
+store), against the former single-band geometry_nn detail: -0.06 dB, +0.002 SSIM and -0.032
+SWD on the means, the best SWD of all methods; on the same completions strength 0.35 gave
+-0.04 dB and -0.027 SWD, 0.65 -0.13 dB and -0.042 SWD. `detail: geometry_nn` takes the bands
+from a copy of known patches instead (at 0.5: -0.13 dB, -0.008 SSIM, -0.026 SWD), `none` keeps
+the averaged completion.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that

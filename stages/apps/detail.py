@@ -44,8 +44,9 @@ def bands(texture: np.ndarray, mask: np.ndarray, scales: Sequence[float]) -> lis
     in texels."""
     weight = mask.astype(np.float32)
     levels = [np.asarray(texture, dtype=np.float32)]
+    weighted = levels[0] * weight[..., None]
     for sigma in scales:
-        num = cv2.GaussianBlur(levels[0] * weight[..., None], (0, 0), sigma)
+        num = cv2.GaussianBlur(weighted, (0, 0), sigma)
         den = cv2.GaussianBlur(weight, (0, 0), sigma)[..., None]
         levels.append(num / np.maximum(den, 1e-6))
     return [(fine - coarse).astype(np.float32) for fine, coarse in itertools.pairwise(levels)]

@@ -19,9 +19,10 @@ with no learning:
 5. The fill: prediction + kriged residual at the unseen texels, clipped to [0, 1]; known texels
    as given, unmapped texels padded (`surface_knn`'s padding).
 
-`continuation` returns step 4 as a texture: `complete`'s `continuation: kriging` adds it to the
-model's completion, and `regression_kriging` gives it with the fill (`complete`'s detail donor)
-from one fit. `surface_kriging_fill` keeps the baseline contract of `stages.baselines.surface`.
+`regression_kriging` returns the fill with step 4 as a texture (the correction) and the fitted
+covariance: `complete`'s `continuation: kriging` adds the correction to the model's completion,
+and its `detail: surface_kriging` takes bands from the fill. `surface_kriging_fill` keeps the
+baseline contract of `stages.baselines.surface`.
 """
 
 from __future__ import annotations
@@ -132,47 +133,32 @@ def krige(known_points: np.ndarray, known_values: np.ndarray, targets: np.ndarra
     return out
 
 
-def continuation(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *,
-                 rng: np.random.Generator, k: int = 32,
-                 fit: np.ndarray | None = None) -> tuple[np.ndarray, Covariance | None]:
-    """Steps 1-4: the kriged residual at every unseen mapped texel, 0 elsewhere.
-
-    texture, known, surface : as the baseline contract
-    rng     : draws the occlusion rays of the features (as `surface_knn_fill`) and the pairs
-    fit     : `surface_knn_fit(texture, known, surface, rng=...)` when already made
-    returns : ((T, T, 3) float32 correction, the fitted covariance or None when nothing is
-              unseen or fewer than 2 texels are known)
-    """
-    texture, known = check_inputs(texture, known, surface)
-    mapped = surface.mapped
-    source, target = known & mapped, mapped & ~known
-    correction = np.zeros(texture.shape, dtype=np.float32)
-    if source.sum() < 2 or not target.any():
-        return correction, None
-    if fit is None:
-        fit = surface_knn_fit(texture, known, surface, rng=rng)
-    points = interpolate(surface.raster, surface.mesh.vertices)
-    residual = texture[source].astype(np.float64) - fit[source]
-    covariance = fit_covariance(points[source], residual, rng)
-    correction[target] = krige(points[source], residual, points[target], covariance, k=k)
-    return correction, covariance
-
-
 def regression_kriging(texture: np.ndarray, known: np.ndarray, surface: SurfaceData, *,
                        rng: np.random.Generator, k: int = 32
                        ) -> tuple[np.ndarray, np.ndarray, Covariance | None]:
-    """Steps 1-5 from one regression fit: (the fill, `continuation`'s correction, its
-    covariance).
+    """Steps 1-5 of the module docstring, from one regression fit.
 
-    texture : (T, T, 3) float, known : (T, T) bool, surface : `SurfaceData` (T, T)
-    rng     : as `continuation`; k : known texels per kriged texel
-    returns : ((T, T, 3) fill of the texture's dtype, (T, T, 3) float32, Covariance or None)
+    texture, known, surface : as the baseline contract
+    rng     : draws the occlusion rays of the features (as `surface_knn_fill`), then the pairs
+    k       : known texels per kriged texel
+    returns : (the (T, T, 3) fill of the texture's dtype; the (T, T, 3) float32 correction of
+              step 4, the kriged residual at every unseen mapped texel and 0 elsewhere; the
+              fitted covariance, or None when nothing is unseen or fewer than 2 texels are
+              known, the correction then 0)
     """
     texture, known = check_inputs(texture, known, surface)
     fit = surface_knn_fit(texture, known, surface, rng=rng)
-    correction, covariance = continuation(texture, known, surface, rng=rng, k=k, fit=fit)
+    mapped = surface.mapped
+    source, target = known & mapped, mapped & ~known
+    correction = np.zeros(texture.shape, dtype=np.float32)
+    covariance = None
+    if source.sum() >= 2 and target.any():
+        points = interpolate(surface.raster, surface.mesh.vertices)
+        residual = texture[source].astype(np.float64) - fit[source]
+        covariance = fit_covariance(points[source], residual, rng)
+        correction[target] = krige(points[source], residual, points[target], covariance, k=k)
     out = np.where(known[..., None], texture, np.clip(fit + correction, 0.0, 1.0))
-    fill = keep_known(texture, known, pad_filled(out, known | surface.mapped))
+    fill = keep_known(texture, known, pad_filled(out, known | mapped))
     return fill, correction, covariance
 
 
@@ -181,7 +167,7 @@ def surface_kriging_fill(texture: np.ndarray, known: np.ndarray, surface: Surfac
     """Complete a texture by regression kriging (step 5 of the module docstring).
 
     texture : (T, T, 3) float, known : (T, T) bool, surface : `SurfaceData` (T, T)
-    rng     : as `continuation`; k : known texels per kriged texel
+    rng     : as `regression_kriging`; k : known texels per kriged texel
     returns : (T, T, 3) texture's dtype
     """
     return regression_kriging(texture, known, surface, rng=rng, k=k)[0]

@@ -163,7 +163,7 @@ def test_complete_continuation_adds_the_kriged_residual_to_the_new_texels_only(
         upstream, tiny_model_folder, tmp_path):
     from stages.apps.coverage import texel_map
     from stages.baselines.surface import SurfaceData
-    from stages.baselines.surface_kriging import continuation
+    from stages.baselines.surface_kriging import regression_kriging
 
     inputs, mesh = upstream
     done = _complete_each(inputs, tiny_model_folder, tmp_path, "continuation",
@@ -180,8 +180,8 @@ def test_complete_continuation_adds_the_kriged_residual_to_the_new_texels_only(
     known, mapped = alpha > 0, raster.mask
     assert np.abs(plain - continued)[known | ~mapped].max() < 1e-4  # 16-bit PNG rounding
     # the same completion underneath, plus the correction the stage's generator makes
-    correction, _ = continuation(texture, known, SurfaceData(mesh, raster),
-                                 rng=np.random.default_rng([7, 6]))
+    _, correction, _ = regression_kriging(texture, known, SurfaceData(mesh, raster),
+                                          rng=np.random.default_rng([7, 6]))
     new = mapped & ~known
     np.testing.assert_allclose(continued[new], np.clip(plain[new] + correction[new], 0, 1),
                                atol=2e-4)

@@ -21,12 +21,16 @@ from stages.baselines.geometry_nn import _rotations, geometry_nn_fill
 from stages.baselines.mean_colour import mean_colour_fill
 from stages.baselines.registry import BASELINES
 from stages.baselines.surface import SurfaceData, surface_data
-from stages.baselines.surface_knn import held_out_prior, surface_knn_fill, texel_features
+from stages.baselines.surface_knn import (
+    held_out_prior,
+    surface_knn_fill,
+    surface_knn_fit,
+    texel_features,
+)
 from stages.baselines.surface_kriging import (
     NUGGET_FLOOR,
     REACH,
     Covariance,
-    continuation,
     fit_covariance,
     krige,
     regression_kriging,
@@ -540,17 +544,16 @@ def test_surface_kriging_continues_the_texture_across_the_edge_of_the_known_regi
     gain = _psnr(kriged, truth, beside) - _psnr(knn, truth, beside)
     assert gain > 1.2, gain  # 1.6 dB here, 3.3 dB within 0.03 of the edge
     assert _psnr(kriged, truth, bumps.unseen) > _psnr(knn, truth, bumps.unseen) + 0.05
-    # the correction is what continuation returns, and nothing where nothing is unseen
-    correction, fitted = continuation(partial, bumps.known, bumps.surface,
-                                      rng=np.random.default_rng(0))
+    # the fill is the regression plus the correction, which is 0 where nothing is unseen
+    fill, correction, fitted = regression_kriging(partial, bumps.known, bumps.surface,
+                                                  rng=np.random.default_rng(0))
+    assert np.array_equal(fill, kriged)
     assert fitted is not None and fitted.sill > 0
     assert (correction[~bumps.unseen] == 0).all() and np.abs(correction[beside]).mean() > 0.01
-    # one fit gives both (complete's detail donor and its continuation), as the two calls do
-    fill, same, covariance = regression_kriging(partial, bumps.known, bumps.surface,
-                                                rng=np.random.default_rng(0))
-    assert np.array_equal(fill, kriged) and np.array_equal(same, correction)
-    assert covariance == fitted
+    fit = surface_knn_fit(partial, bumps.known, bumps.surface, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(
+        fill[bumps.unseen], np.clip(fit + correction, 0.0, 1.0)[bumps.unseen].astype(fill.dtype))
     everything = bumps.surface.mapped | bumps.known
-    none, nothing = continuation(np.nan_to_num(truth), everything, bumps.surface,
-                                 rng=np.random.default_rng(0))
+    _, none, nothing = regression_kriging(np.nan_to_num(truth), everything, bumps.surface,
+                                          rng=np.random.default_rng(0))
     assert nothing is None and not none.any()
