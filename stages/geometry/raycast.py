@@ -16,7 +16,7 @@ the page faults that dominated whole-image passes.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -126,23 +126,30 @@ class RayCaster:
         table[:-1, 2 * k :] = corners[:, 2] - corners[:, 0]
         self._table = table
 
-    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> dict[str, np.ndarray]:
-        """Closest hits of rays (n, 3) float32 (origins may be a broadcast view).
+    def intersect(self, origins: np.ndarray, directions: np.ndarray,
+                  threaded: bool = True) -> dict[str, np.ndarray]:
+        """Closest hits of rays (n, 3) float32 (origins may be a broadcast view), on the
+        caster's threads unless `threaded` is False (a caller already on one of them).
 
         returns Embree's arrays: primID (n,) int32 face (-1: miss), u, v (n,) float32 (the hit
         is (1 - u - v) p0 + u p1 + v p2), tfar (n,) float32 ray parameter of the hit
         """
         n = len(directions)
-        parts = min(self.threads, n // _MIN_THREAD_RAYS)
+        parts = min(self.threads, n // _MIN_THREAD_RAYS) if threaded else 1
         if parts < 2:
             return self._scene.run(origins, directions, output=1)
+        cuts = np.linspace(0, n, parts + 1).astype(int)
+        chunks = self.map(
+            lambda a, b: self._scene.run(origins[a:b], directions[a:b], output=1),
+            cuts[:-1], cuts[1:])
+        return {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+
+    def map(self, fn: Callable, *args: Iterable) -> list:
+        """`[fn(*a) for a in zip(*args)]` on the caster's threads (Embree and most of numpy
+        and OpenCV run without the GIL); `fn` must not call `map` itself."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="embree")
-        cuts = np.linspace(0, n, parts + 1).astype(int)
-        chunks = list(self._pool.map(
-            lambda a, b: self._scene.run(origins[a:b], directions[a:b], output=1),
-            cuts[:-1], cuts[1:]))
-        return {name: np.concatenate([c[name] for c in chunks]) for name in chunks[0]}
+        return list(self._pool.map(fn, *args))
 
     def interpolate(self, face_id: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """(K, n) float32 channel-major attributes at hits (zero where face_id is -1): rows
@@ -208,16 +215,26 @@ def render_gbuffers(
     else:
         k = _BAND_RAYS // per_camera
         bands = [(b * h, min(len(cams), b + k) * h) for b in range(0, len(cams), k)]
-    for r0, r1 in bands:
+    #    Several bands run one per thread, each casting on its own, so that the shading
+    #    runs beside the casting; one band casts on every thread.
+    per_thread = len(bands) > 1 and caster.threads > 1
+
+    def band(r0: int, r1: int) -> None:
         sub = slice(r0 * s, r1 * s)
         parts = [(cams[b], slice((max(r0, b * h) - r0) * s * s * w,
                                  (min(r1, (b + 1) * h) - r0) * s * s * w))
                  for b in range(r0 // h, (r1 - 1) // h + 1)]
         samples = _shade(
             mesh, parts, caster, rays.origins[sub].reshape(-1, 3),
-            rays.directions[sub].reshape(-1, 3),
+            rays.directions[sub].reshape(-1, 3), threaded=not per_thread,
         )
         out.write(samples, r0, r1)
+
+    if per_thread:
+        caster.map(band, *zip(*bands, strict=True))
+    else:
+        for r0, r1 in bands:
+            band(r0, r1)
 
     # 2. Positions relative to the anchor pixel, in the camera frame.
     buffers = []
@@ -230,8 +247,9 @@ def render_gbuffers(
             rot = camera.rotation
             point = out.anchor_point((anchor[0] + b * h, anchor[1]))
             affine = np.concatenate([rot, -rot @ point[:, None]], axis=1)
-            rel = cv2.transform(out.position[own], affine.astype(np.float32))
-            rel[~out.covered[own]] = 0.0
+            # zero where uncovered: cv2.copyTo into a fresh (zeroed) array, ~30x a masked store
+            rel = cv2.copyTo(cv2.transform(out.position[own], affine.astype(np.float32)),
+                             out.covered[own].view(np.uint8))
         buffers.append(GBuffer(
             face_id=out.face_id[own],
             bary=out.bary[own],
@@ -275,10 +293,11 @@ def _shade(
     caster: RayCaster,
     origins: np.ndarray,
     directions: np.ndarray,
+    threaded: bool,
 ) -> _Samples:
     """Cast rays (n, 3) and compute every per-ray quantity of the buffer; `parts` names the
     camera of each slice of the rays."""
-    hits = caster.intersect(origins, directions)
+    hits = caster.intersect(origins, directions, threaded)
     face, u, v, t = hits["primID"], hits["u"], hits["v"], hits["tfar"]
     hit = face >= 0
     hit_f = hit.astype(np.float32)

@@ -151,8 +151,10 @@ def test_threaded_ray_queries_equal_one_thread(fine_sphere):
     a, b = one.intersect(o, d), four.intersect(o, d)
     assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
     assert (a["primID"] >= 0).mean() > 0.2
-    ga, gb = render_gbuffer(fine_sphere, cam, one, 3), render_gbuffer(fine_sphere, cam, four, 3)
-    assert all(np.array_equal(x, y) for x, y in zip(ga, gb, strict=True))
+    for s in (1, 3):  # 3 and 20 bands of rays, cast and shaded one band per thread by four
+        ga, gb = render_gbuffer(fine_sphere, cam, one, s), render_gbuffer(fine_sphere, cam, four, s)
+        assert all(np.array_equal(x, y) for x, y in zip(ga, gb, strict=True))
+        assert not ga.mask.all() and (ga.rel_position[ga.coverage == 0] == 0).all()
     with pytest.raises(ValueError, match="threads must be at least 1"):
         RayCaster(fine_sphere, threads=0)
 
