@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import sparse
 
-from stages.geometry.backproject import TexelSurface, backproject, texel_surface
+from stages.geometry.backproject import TexelSurface, backproject_texels, texel_surface
 from stages.geometry.cameras import Camera
 from stages.geometry.mesh import Mesh
 from stages.geometry.raycast import GBuffer, RayCaster, render_gbuffers
@@ -266,14 +266,8 @@ def project_texels(texels: TexelMap, camera: Camera, gbuffer: GBuffer) -> TexelP
     h, w = camera.height, camera.width
     cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     coords = np.stack([cols, rows], axis=2).astype(np.float32)
-    part = backproject(subset, camera, gbuffer, coords)
-    index = subset.index
-    reached = index[part.alpha.reshape(-1)[index] > 0]
-    return TexelProjection(
-        reached.astype(np.int64),
-        part.texture.reshape(-1, 2)[reached],
-        part.weight.reshape(-1)[reached],
-    )
+    part = backproject_texels(subset, camera, gbuffer, coords)
+    return TexelProjection(part.texel.astype(np.int64), part.values, part.weight)
 
 
 def greedy_batches(

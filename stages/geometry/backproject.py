@@ -89,6 +89,21 @@ def texel_surface(mesh: Mesh, raster: UVRaster) -> TexelSurface:
     return TexelSurface(t, index, points, normals, n_dot_p, np.sum(points**2, axis=0))
 
 
+class TexelValues(NamedTuple):
+    """A view's values at the texels it reaches (`backproject_texels`), sparse.
+
+    texel     : (n,) int64 flat texel index, in the order of `TexelSurface.index`
+    values    : (n, C) or (n,) float32 the image's values there
+    weight    : (n,) float32 cos ** power of the view angle
+    footprint : as `PartialTexture.footprint`
+    """
+
+    texel: np.ndarray
+    values: np.ndarray
+    weight: np.ndarray
+    footprint: float
+
+
 def backproject(
     texels: TexelSurface,
     camera: Camera,
@@ -118,6 +133,32 @@ def backproject(
     The footprint of the result is sqrt(reached texels / camera pixels they project into), at
     least 1: the mean side, in texels, of one pixel's patch of texels.
     """
+    got = backproject_texels(texels, camera, gbuffer, image, max_angle, power, depth_tolerance,
+                             erode, discontinuity)
+    t = texels.size
+    texture = np.zeros((t * t, *got.values.shape[1:]), dtype=np.float32)
+    alpha = np.zeros(t * t, dtype=np.float32)
+    weight = np.zeros(t * t, dtype=np.float32)
+    texture[got.texel] = got.values
+    alpha[got.texel] = 1.0
+    weight[got.texel] = got.weight
+    return PartialTexture(texture.reshape(t, t, *got.values.shape[1:]), alpha.reshape(t, t),
+                          weight.reshape(t, t), got.footprint)
+
+
+def backproject_texels(
+    texels: TexelSurface,
+    camera: Camera,
+    gbuffer: GBuffer,
+    image: np.ndarray,
+    max_angle: float = math.radians(75.0),
+    power: float = 2.0,
+    depth_tolerance: float = 2e-3,
+    erode: int = 1,
+    discontinuity: float = 8.0,
+) -> TexelValues:
+    """`backproject` at the reached texels only (no (T, T) arrays: for the many small cameras
+    of a completion plan); the same arguments."""
     h, w = camera.height, camera.width
     if gbuffer.depth.shape != (h, w):
         raise ValueError(
@@ -133,31 +174,27 @@ def backproject(
         raise ValueError(f"max_angle must be in (0, pi/2) radians, got {max_angle!r}")
     if isinstance(erode, bool) or int(erode) != erode or erode < 0:
         raise ValueError(f"erode must be a non-negative integer, got {erode!r}")
-    t = texels.size
-    channels = img.shape[2:]
-    texture = np.zeros((t * t, *channels), dtype=np.float32)
-    alpha = np.zeros(t * t, dtype=np.float32)
-    weight = np.zeros(t * t, dtype=np.float32)
     view = _View(camera, gbuffer, _trusted_pixels(gbuffer, camera.focal_px, erode, discontinuity))
     scale = np.array([img.shape[1] / w, img.shape[0] / h], dtype=np.float32)
     hit = np.zeros(h * w, dtype=bool)  # camera pixels some reached texel projects into
-    reached = 0
+    found, values, weights = [], [], []
     # Texels in chunks: small temporaries stay in cache and are reused (no page faults).
     for start in range(0, len(texels.index), _CHUNK_TEXELS):
         chunk = slice(start, start + _CHUNK_TEXELS)
         kept, cos, pixels, pixel = view.texels_seen(
             texels, chunk, math.cos(max_angle), depth_tolerance
         )
-        texel = texels.index[chunk][kept]
-        texture[texel] = sample_image(img, pixels * scale)
-        alpha[texel] = 1.0
-        weight[texel] = cos**power
+        found.append(texels.index[chunk][kept])
+        values.append(sample_image(img, pixels * scale))
+        weights.append(cos**power)
         hit[pixel] = True
-        reached += len(texel)
-    footprint = math.sqrt(max(reached / max(int(hit.sum()), 1), 1.0))
-    return PartialTexture(
-        texture.reshape(t, t, *channels), alpha.reshape(t, t), weight.reshape(t, t), footprint
-    )
+    if not found:  # a surface with no texels
+        return TexelValues(np.zeros(0, dtype=np.int64), np.zeros((0, *img.shape[2:]),
+                           dtype=np.float32), np.zeros(0, dtype=np.float32), 1.0)
+    texel = np.concatenate(found)
+    return TexelValues(texel, np.concatenate(values).astype(np.float32, copy=False),
+                       np.concatenate(weights).astype(np.float32, copy=False),
+                       math.sqrt(max(len(texel) / max(int(hit.sum()), 1), 1.0)))
 
 
 def chart_labels(texels: TexelSurface) -> np.ndarray:

@@ -55,7 +55,7 @@ def test_texel_projections_are_what_backproject_writes(ball):
         image = np.random.default_rng(2).random((PATCH, PATCH, 3)).astype(np.float32)
         full = backproject(ball.texels.surface, camera, g, image)
         assert np.array_equal(proj.texels, np.flatnonzero(full.alpha.reshape(-1) > 0))
-        np.testing.assert_allclose(proj.weight, full.weight.reshape(-1)[proj.texels], rtol=1e-5)
+        np.testing.assert_array_equal(proj.weight, full.weight.reshape(-1)[proj.texels])
         assert proj.pixels.min() >= 0 and proj.pixels.max() <= PATCH
         assert t * t > proj.texels.max()
 
