@@ -33,3 +33,25 @@ def test_two_commands_exist_and_ci_runs_the_test_command():
     assert re.search(r"^demo: setup\n\t\$\(BIN\)/gloss run dags/smoke.yaml", makefile, re.M)
     assert re.search(r"^test: setup\n", makefile, re.M)
     assert "make test" in (REPO / ".ci" / "run").read_text()
+
+
+def _anchors(markdown: str) -> set[str]:
+    """GitHub's heading anchors: lower case, punctuation dropped, spaces as hyphens."""
+    heads = re.findall(r"^#+ (.+)$", markdown, flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in heads}
+
+
+def test_relative_links_and_their_anchors_resolve():
+    """Every relative link of the README and of docs/*.md names a file of the repository, and
+    every #anchor a heading of that file (the README points into docs/ for the full records)."""
+    for page in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]:
+        text = page.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target):
+                continue
+            path, _, anchor = target.partition("#")
+            file = (page.parent / path).resolve() if path else page
+            assert file.exists(), f"{page.name} links to {target}: no such file"
+            if anchor and file.suffix == ".md":
+                assert anchor in _anchors(file.read_text()), (
+                    f"{page.name} links to {target}: no such heading in {file.name}")
