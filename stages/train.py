@@ -84,6 +84,10 @@ class TrainingParams(Params):
         "mixed", description="with geometry_prior > 0, the prior the holes show in training: "
         "the patches' stored surface prior (what complete shows by default), that of "
         "geometry_prior patches of nearest geometry (what fill shows), or either per batch")
+    prior_dropout: float = Field(0.0, ge=0, le=1, description="with geometry_prior > 0, share "
+                                 "of training batches whose holes show no prior (the patch's "
+                                 "mean kept colour), so their colour must come from the batch's "
+                                 "other patches and reference through the attention")
     # run
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: cuda when "
                                                    "available")
@@ -201,7 +205,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
         start, history = info.step, info.extra["history"]
         ctx.log.info("resumed from step %d", start)
     eval_set = [shards.batch(eval_split, ctx.seed + 1, i, p.batch_size, p.batch_selection,
-                             config.geometry_prior, p.prior).to(device)
+                             config.geometry_prior, p.prior, p.prior_dropout).to(device)
                 for i in range(p.eval_batches)]
 
     # 3. The loop.
@@ -210,7 +214,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     for step in range(start, p.steps):
         generator = tr.step_generator(ctx.seed, step)
         batch = shards.batch("train", ctx.seed, step, p.batch_size, p.batch_selection,
-                             config.geometry_prior, p.prior).to(device)
+                             config.geometry_prior, p.prior, p.prior_dropout).to(device)
         logs = tr.training_step(model, optimizer, ema, batch, objective, generator, settings,
                              image_loss)
         history["train"].append([step + 1, logs["loss"], logs["target_loss"],
@@ -258,7 +262,7 @@ def _report(folder, model, shards, eval_split, objective, settings, history, inf
         "val loss (EMA)": (val[:, 0], val[:, 2])}, title="training", xlabel="step",
         ylabel="loss")
     batch = shards.batch(eval_split, seed + 2, 0, min(p.batch_size, 8), p.batch_selection,
-                         model.config.geometry_prior, p.prior).to(device)
+                         model.config.geometry_prior, p.prior, p.prior_dropout).to(device)
     rows = preview(model, batch, objective, step_generator(seed, -1), settings,
                    steps=p.preview_steps or objective.sampling_defaults[0])
     tiles, labels = [], []

@@ -36,7 +36,9 @@ for its patches' holes: `prior_kind="surface"` the stored surface prior (what `c
 default), `"geometry"` the geometry prior (`stages.baselines.geometry_nn.geometry_prior`, what
 `fill` shows) of k of the view's other patches: none of the batch (their hidden pixels must not
 come back as another patch's prior) and none overlapping the patch, as a completion's brush lies
-apart from its targets; `"mixed"` one of the two per batch, each with probability 1/2.
+apart from its targets; `"mixed"` one of the two per batch, each with probability 1/2. With
+`prior_dropout` > 0 that share of the batches carries no prior, so their holes show the patch's
+mean kept colour and their colours can only come from the batch's other patches and reference.
 """
 
 from __future__ import annotations
@@ -208,26 +210,31 @@ class PatchShards:
         return self._sources[shard]
 
     def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
-              prior: int = 0, prior_kind: str = "surface"):
+              prior: int = 0, prior_kind: str = "surface", prior_dropout: float = 0.0):
         """The PatchBatch of `size` patches of one view at training step `step`, with a prior
         in the holes when `prior` > 0 (`prior_kind` "surface": the stored one; "geometry": that
-        of `prior` source patches each; "mixed": either, drawn per batch)."""
+        of `prior` source patches each; "mixed": either, drawn per batch), except in a share
+        `prior_dropout` of the batches."""
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in {self.folder}: build_patches made none "
                              "for that split")
         rng = np.random.default_rng([seed, step])
         return self.view_batch(views[int(rng.integers(len(views)))]["shard"], rng, size,
-                               selection, prior, prior_kind)
+                               selection, prior, prior_kind, prior_dropout)
 
     def view_batch(self, shard: str, rng: np.random.Generator, size: int, selection: str,
-                   prior: int, prior_kind: str):
+                   prior: int, prior_kind: str, prior_dropout: float = 0.0):
         if prior_kind not in PRIOR_KINDS:
             raise ValueError(f"unknown prior kind {prior_kind!r}: use one of {PRIOR_KINDS}")
+        if not 0.0 <= prior_dropout <= 1.0:
+            raise ValueError(f"prior_dropout is a share of batches: give 0 to 1, not "
+                             f"{prior_dropout}")
         view = self.load_view(shard)
         picks = pick_patches(view, rng, size, selection)
         batch = self.patch_batch(view, picks)
-        if not prior:
+        # (the draw only when asked, so a run without dropout keeps its batches)
+        if not prior or (prior_dropout and rng.random() < prior_dropout):
             return batch
         if prior_kind == "mixed":
             prior_kind = PRIOR_KINDS[int(rng.integers(2))]
@@ -282,14 +289,14 @@ class ShardSet:
         return [{**e, "mesh": m} for m, s in self.meshes.items() for e in s.views(split)]
 
     def batch(self, split: str, seed: int, step: int, size: int, selection: str = "random",
-              prior: int = 0, prior_kind: str = "surface"):
+              prior: int = 0, prior_kind: str = "surface", prior_dropout: float = 0.0):
         views = self.views(split)
         if not views:
             raise ValueError(f"no {split!r} patches in any of {len(self.meshes)} meshes' shards")
         rng = np.random.default_rng([seed, step])
         entry = views[int(rng.integers(len(views)))]
         return self.meshes[entry["mesh"]].view_batch(entry["shard"], rng, size, selection, prior,
-                                                     prior_kind)
+                                                     prior_kind, prior_dropout)
 
 
 SELECTIONS = ("random", "geometry")

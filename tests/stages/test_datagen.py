@@ -127,6 +127,20 @@ def test_each_patch_carries_a_held_out_surface_prior(smoke_data):
         assert torch.equal(mixed.albedo, alone[kind].albedo)
         drawn.append(kind)
     assert set(drawn) == {"surface", "geometry"}, drawn
+    # prior_dropout: that share of the batches shows no prior, the rest the same priors
+    dropped = []
+    for seed in range(12):
+        def batch(dropout, seed=seed):
+            return shards.view_batch(shard, np.random.default_rng(seed), 8, "random", 8,
+                                     "surface", dropout)
+        kept, maybe = batch(0.0), batch(0.5)
+        assert torch.equal(maybe.albedo, kept.albedo)
+        assert maybe.prior is None or torch.equal(maybe.prior, kept.prior)
+        dropped.append(maybe.prior is None)
+        assert batch(1.0).prior is None
+    assert 0 < sum(dropped) < len(dropped), dropped
+    with pytest.raises(ValueError, match="prior_dropout is a share of batches: give 0 to 1"):
+        shards.batch("train", 7, 3, 8, prior=8, prior_dropout=1.5)
     with pytest.raises(ValueError, match="unknown prior kind 'nearest'"):
         shards.batch("train", 7, 3, 8, prior=8, prior_kind="nearest")
 
