@@ -6,48 +6,28 @@ cameras over the whole surface chosen greedily (each overlapping completed textu
 targets and references through the trained model with synchronised diffusion, predictions
 back-projected into still-empty texels, seams dilated and holes filled. For a model trained
 with a geometry prior, the targets' holes show the `surface_knn` fill of the partial texture
-(`prior: surface`: every unseen texel the mean colour of the known texels of nearest curvature
-and occlusion; on the benchmark +0.35 dB and +0.03 SSIM over the brush's geometry prior the
-model was trained with) or, with `prior: geometry`, that geometry prior. `passes` such
-completions, each with its own brush, cameras and noise, are averaged per texel: closer to the
-posterior mean (on the benchmark 4 passes gave +0.0-0.5 dB and +0.01-0.04 SSIM over one, for
-less detail). The model may come from another mesh (transfer: wire `model` to
-`{from: train.model, mesh: other}`). With `adapt_steps`, a copy of the model is first
-fine-tuned on the test view's own patches (test-time adaptation, `stages.apps.adapt`; on the
-benchmark 500 steps at 3e-4 gave +0.005 SSIM, -0.003 dB and +0.01 SWD for 2-3 minutes per mesh,
-so it is off by default). Then the texels not known are moved toward the mean known colour by
-how well this mesh's colour can be predicted, measured on known texels held out
-(`stages.apps.shrink`). `shrink: model` (the default) runs one more completion pass with a third
-of the known region's spatial blocks hidden, its cameras only where they reach the hidden
-texels, and fits its prediction of them to their colour: weight 1 where the completion
-predicts as well as it claims, less where it does not (on the
-benchmark 1 on the cylinder and the urchin, 0.65 on the fish, 0.83 on the torus: +0.015 dB,
-+0.006 SSIM and +0.020 SWD on the means, and SSIM not below the best UV-space baseline on 3 of
-4 meshes instead of 2). `shrink: surface` measures it on the `surface_knn` regression instead
-(cheaper, but it shrinks where the network beats the regression); `none` keeps the completion.
-Where too little of the view is left for the held-out pass to sample a brush, nothing is
-shrunk and coverage.json says why (`shrink_skipped`). Then `continuation: kriging` (the
-default) adds what the `surface_knn` regression leaves unexplained on the known texels, kriged
-into the unseen texels beside them (`stages.baselines.surface_kriging`; coverage.json's
-`continuation` holds the fitted covariance), so the texture goes on across the view's edge
-instead of restarting from the regression there. Last, `detail: surface_kriging` (the default)
-puts back part of the detail the averaging takes out, band by band (one band per Gaussian
-scale of `detail_scales`), from the regression kriging fill, whose detail follows the
-geometry: each band's energy in the new texels moves `detail_strength` of the way to the known
-texels' (`stages.apps.detail`; coverage.json's `detail_gains`). On the benchmark (a fresh
-store), against the former single-band geometry_nn detail: -0.06 dB, +0.002 SSIM and -0.032
-SWD on the means, the best SWD of all methods; on the same completions strength 0.35 gave
--0.04 dB and -0.027 SWD, 0.65 -0.13 dB and -0.042 SWD. `detail: geometry_nn` takes the bands
-from a copy of known patches instead (at 0.5: -0.13 dB, -0.008 SSIM, -0.026 SWD), `none` keeps
-the averaged completion.
+(`prior: surface`) or the brush's geometry prior the model was trained with (`prior:
+geometry`). `passes` such completions, each with its own brush, cameras and noise, are averaged
+per texel (closer to the posterior mean, with less detail). Before the passes, `adapt_steps`
+fine-tunes a copy of the model on the test view's own patches (`stages.apps.adapt`; off by
+default). After them, `shrink` moves the texels not known toward the mean known colour by
+how well this mesh's colour is predicted on known texels held out (`stages.apps.shrink`;
+`model`: one more pass with a third of the known region's blocks hidden; `surface`: the
+`surface_knn` regression's cross-validation; where too little is left for the held-out pass,
+nothing is shrunk and coverage.json says why); `continuation` continues the known texture across the
+view's edge and `detail` puts back, band by band, the detail the averaging took out
+(`stages.apps.finish`). The model may come from another mesh (transfer: wire `model` to
+`{from: train.model, mesh: other}`). What each of these gave on the benchmark is in the
+README's lever table.
 
 `method: geometry_nn` completes without a model instead: every unseen patch copies the known
 patch of nearest geometry (`stages.baselines.geometry_nn`, the evaluation's baseline of that
 name), for the meshes where it does better; the `model` input is then not needed.
 
 Outputs: `texture` (albedo.png, alpha.png, coverage.json: texel fractions by known / model /
-dilation / hole fill / empty) and `preview` (partial vs completed texture, texel sources, and
-renders before and after).
+dilation / hole fill / empty, the shrink weight, the continuation's covariance, the detail's
+gains) and `preview` (partial vs completed texture, texel sources, and renders before and
+after).
 """
 
 from __future__ import annotations
@@ -175,16 +155,14 @@ def complete(ctx: Context[CompleteParams]) -> None:
         resample_partial,
     )
     from stages.apps.coverage import CameraSettings, texel_map
-    from stages.apps.detail import transfer_detail
+    from stages.apps.finish import finish_completion
     from stages.apps.inpaint import reference_pool
     from stages.apps.previews import completion_preview
     from stages.apps.references import make_descriptor
     from stages.apps.shrink import held_out_weight, shrink_toward_mean
     from stages.apps.sync import sampling_settings
-    from stages.baselines.geometry_nn import geometry_nn_fill
     from stages.baselines.surface import SurfaceData
     from stages.baselines.surface_knn import surface_knn_fill
-    from stages.baselines.surface_kriging import regression_kriging
     from stages.figures import save_png
     from stages.geometry.raycast import RayCaster
     from stages.io.mesh_artifact import load_prepared
@@ -293,31 +271,21 @@ def complete(ctx: Context[CompleteParams]) -> None:
     if weight is not None:
         result = result._replace(
             texture=shrink_toward_mean(result.texture, alpha > 0, texels.mapped, weight))
-    known, new, kriged = alpha > 0, texels.mapped & (alpha <= 0), None
-    if p.continuation == "kriging" or p.detail == "surface_kriging":
-        regression, correction, kriged = regression_kriging(
-            texture, known, surface, rng=np.random.default_rng([ctx.seed, 6]))
-    if p.continuation == "kriging":
-        result = result._replace(texture=np.where(
-            new[..., None], np.clip(result.texture + correction, 0.0, 1.0),
-            result.texture).astype(np.float32))
-        ctx.log.info("continuation: %s", kriged)
-    gains = None
-    if p.detail != "none":
-        donor = regression if p.detail == "surface_kriging" else geometry_nn_fill(
-            texture, known, surface, caster=caster, rng=np.random.default_rng([ctx.seed, 5]))
-        detailed, gains = transfer_detail(result.texture, donor, texture, known, texels.mapped,
-                                          scales=p.detail_scales, strength=p.detail_strength)
-        result = result._replace(texture=detailed)
-        ctx.log.info("detail from %s: gains %s", p.detail, np.round(gains, 3).tolist())
+    finished = finish_completion(result.texture, texture, alpha > 0, surface, caster, ctx.seed,
+                                 continuation=p.continuation, detail=p.detail,
+                                 scales=p.detail_scales, strength=p.detail_strength)
+    result = result._replace(texture=finished.texture)
+    ctx.log.info("continuation: %s; detail from %s: gains %s", finished.covariance, p.detail,
+                 None if finished.gains is None else np.round(finished.gains, 3).tolist())
 
     # 5. Outputs.
     coverage = {**result.coverage, "view": view_id, "passes": p.passes, "batches": batches,
                 "relaxed": relaxed,
                 "prior": "none" if not model.config.geometry_prior else p.prior,
-                "shrink_weight": weight, "shrink_skipped": skipped, "detail_gains": gains,
-                "continuation": (None if kriged is None or p.continuation == "none"
-                                 else kriged._asdict())}
+                "shrink_weight": weight, "shrink_skipped": skipped,
+                "detail_gains": finished.gains,
+                "continuation": (None if finished.covariance is None
+                                 else finished.covariance._asdict())}
     write_texture_folder(
         ctx.outputs["texture"], TextureArtifact(result.texture, result.alpha, coverage)
     )

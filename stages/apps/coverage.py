@@ -267,7 +267,7 @@ def project_texels(texels: TexelMap, camera: Camera, gbuffer: GBuffer) -> TexelP
     cols, rows = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     coords = np.stack([cols, rows], axis=2).astype(np.float32)
     part = backproject_texels(subset, camera, gbuffer, coords)
-    return TexelProjection(part.texel.astype(np.int64), part.values, part.weight)
+    return TexelProjection(part.texel, part.values, part.weight)
 
 
 def greedy_batches(

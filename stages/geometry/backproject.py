@@ -104,37 +104,10 @@ class TexelValues(NamedTuple):
     footprint: float
 
 
-def backproject(
-    texels: TexelSurface,
-    camera: Camera,
-    gbuffer: GBuffer,
-    image: np.ndarray,
-    max_angle: float = math.radians(75.0),
-    power: float = 2.0,
-    depth_tolerance: float = 2e-3,
-    erode: int = 1,
-    discontinuity: float = 8.0,
-) -> PartialTexture:
-    """R_mat^-1 for one view: the image's values at the texels the camera sees well.
-
-    texels          : `texel_surface(mesh, raster)` of the mesh the view was rendered from
-    camera          : the view's camera
-    gbuffer         : `render_gbuffer(mesh, camera, caster)` of that view (visibility)
-    image           : (H', W', C) or (H', W') float values to back-project (albedo, materials,
-                      scalars); any resolution with the camera's aspect ratio (e.g. an
-                      upscaled albedo view)
-    max_angle       : largest angle between texel normal and direction to the camera, radians
-    power           : weight exponent p in cos ** p
-    depth_tolerance : depth slack in world units (the unit cube) on top of one pixel's
-                      footprint along the slope
-    erode           : pixels trimmed from the silhouette and from depth discontinuities
-    discontinuity   : depth jump between neighbouring pixels, in pixel footprints
-                      (depth / focal length in pixels), that marks an occlusion edge
-    The footprint of the result is sqrt(reached texels / camera pixels they project into), at
-    least 1: the mean side, in texels, of one pixel's patch of texels.
-    """
-    got = backproject_texels(texels, camera, gbuffer, image, max_angle, power, depth_tolerance,
-                             erode, discontinuity)
+def backproject(texels: TexelSurface, camera: Camera, gbuffer: GBuffer, image: np.ndarray,
+                **options) -> PartialTexture:
+    """`backproject_texels` (the same arguments) scattered into a (T, T) partial texture."""
+    got = backproject_texels(texels, camera, gbuffer, image, **options)
     t = texels.size
     texture = np.zeros((t * t, *got.values.shape[1:]), dtype=np.float32)
     alpha = np.zeros(t * t, dtype=np.float32)
@@ -157,8 +130,26 @@ def backproject_texels(
     erode: int = 1,
     discontinuity: float = 8.0,
 ) -> TexelValues:
-    """`backproject` at the reached texels only (no (T, T) arrays: for the many small cameras
-    of a completion plan); the same arguments."""
+    """R_mat^-1 for one view: the image's values at the texels the camera sees well, sparse
+    (no (T, T) arrays: for the many small cameras of a completion plan; `backproject` makes
+    the dense partial texture).
+
+    texels          : `texel_surface(mesh, raster)` of the mesh the view was rendered from
+    camera          : the view's camera
+    gbuffer         : `render_gbuffer(mesh, camera, caster)` of that view (visibility)
+    image           : (H', W', C) or (H', W') float values to back-project (albedo, materials,
+                      scalars); any resolution with the camera's aspect ratio (e.g. an
+                      upscaled albedo view)
+    max_angle       : largest angle between texel normal and direction to the camera, radians
+    power           : weight exponent p in cos ** p
+    depth_tolerance : depth slack in world units (the unit cube) on top of one pixel's
+                      footprint along the slope
+    erode           : pixels trimmed from the silhouette and from depth discontinuities
+    discontinuity   : depth jump between neighbouring pixels, in pixel footprints
+                      (depth / focal length in pixels), that marks an occlusion edge
+    The footprint of the result is sqrt(reached texels / camera pixels they project into), at
+    least 1: the mean side, in texels, of one pixel's patch of texels.
+    """
     h, w = camera.height, camera.width
     if gbuffer.depth.shape != (h, w):
         raise ValueError(
