@@ -331,9 +331,10 @@ def create_app(
     max_upload: int = MAX_UPLOAD,
     max_workers: int = MAX_WORKERS,
     upload_seconds: float | None = None,
+    spare: Any = None,
 ) -> Any:
     """The FastAPI app over `store` and the DAG file `dag`; `token` None: no token needed
-    (a loopback bind)."""
+    (a loopback bind); `spare` a started `sessions.Worker` to keep as the spare."""
     from pipeline.dag import load_dag
 
     dag_file = load_dag(dag)
@@ -366,7 +367,7 @@ def create_app(
             with contextlib.suppress(RuntimeError):  # the loop closed meanwhile (shutdown)
                 loop.call_soon_threadsafe(q.put_nowait, event)
 
-    manager = SessionManager(store, dag, base, emit, max_workers=max_workers)
+    manager = SessionManager(store, dag, base, emit, max_workers=max_workers, spare=spare)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -49,6 +49,20 @@ def register(subparsers: argparse._SubParsersAction, store_parent: argparse.Argu
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    from stages.apps.sessions import SPARE_NAME, Worker
+
+    # The spare worker first: it imports torch and the fill (seconds) while this process
+    # imports the server and reads the DAG, so that a session opened as soon as the server
+    # answers finds it (nearly) ready.
+    spare = Worker(SPARE_NAME)
+    spare.ready()
+    try:
+        return _serve(args, spare)
+    finally:
+        spare.stop()  # a no-op when the server has stopped it already
+
+
+def _serve(args: argparse.Namespace, spare) -> int:
     try:
         import uvicorn
 
@@ -73,7 +87,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             None if texture == "none" else texture,
         )
         token = None if is_loopback(args.host) else secrets.token_urlsafe(24)
-        app = create_app(args.store, args.dag, base, token=token, max_workers=args.max_workers)
+        app = create_app(args.store, args.dag, base, token=token, max_workers=args.max_workers,
+                         spare=spare)
     except (DagError, LookupError, ValueError) as exc:
         print(f"gloss serve: error: {exc}", file=sys.stderr)
         return 2

@@ -56,6 +56,7 @@ KEEP_JOBS = 1000  # finished jobs a server remembers (GET .../jobs/ID)
 MAX_WORKERS = 4  # warm worker processes at once (each holds its model in memory)
 IDLE_S = 60.0  # a session's queue thread ends after this long without jobs
 SPARE_IDLE_S = 2.0  # a spare worker starts once no job has run for this long
+SPARE_NAME = "gloss-serve-spare"
 
 
 @dataclass(frozen=True)
@@ -416,7 +417,10 @@ class SessionManager:
         base: Base,
         emit: Callable[[str, dict[str, Any]], None] | None = None,
         max_workers: int = MAX_WORKERS,
+        spare: Worker | None = None,
     ):
+        """`spare`: a worker started before the manager (`gloss serve` starts one first, so
+        that it imports while the server does), kept as the spare."""
         if max_workers < 1:
             raise ValueError(f"max_workers must be at least 1, got {max_workers}")
         self.max_workers = max_workers
@@ -431,7 +435,7 @@ class SessionManager:
         self._threads: dict[str, threading.Thread] = {}
         self._workers: dict[str, Worker] = {}
         self._busy_workers: set[str] = set()  # sessions whose worker runs a job now
-        self._spare: Worker | None = None  # a started child for the next session's first job
+        self._spare = spare  # a started child for the next session's first job
         self._worker_free = threading.Condition()
         self._lock = threading.RLock()
         self._closing = False
@@ -672,7 +676,7 @@ class SessionManager:
                     idle_since = time.monotonic()
                 elif (self._spare is None and time.monotonic() - idle_since >= SPARE_IDLE_S
                       and len(self._live_workers()) < self.max_workers):
-                    self._spare = Worker("gloss-serve-spare")
+                    self._spare = Worker(SPARE_NAME)
                     self._spare.ready()
                 self._worker_free.wait(timeout=POLL_S)
 

@@ -995,6 +995,24 @@ def test_a_spare_worker_waits_for_the_next_session_and_counts_against_the_cap(
     assert all(w.process is None for w in manager._workers.values())  # all stopped at close
 
 
+def test_a_worker_started_before_the_server_is_its_spare(served):
+    from stages.apps.sessions import SPARE_NAME, Worker
+
+    folder, store = served
+    early = Worker(SPARE_NAME)
+    early.ready()  # as `gloss serve` does first, before it imports the server
+    pid = early.process.pid
+    app = create_app(store, folder / "dag.yaml", max_workers=1, spare=early)
+    manager = app.app.state.manager
+    with _client(app) as client:
+        created = client.post("/api/sessions", json={"mesh": "ball"}).json()
+        sid = created["session"]["id"]
+        assert _wait(client, sid, created["job"])["state"] == "done"
+        assert manager._workers[sid].process.pid == pid  # the session took that very child
+        assert manager._spare is None  # and, at the cap of one, no other was started
+    assert early.process is None  # stopped with the server
+
+
 def _obj_text(mesh) -> str:
     """The mesh as OBJ text with its UVs."""
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
