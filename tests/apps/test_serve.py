@@ -1013,6 +1013,31 @@ def test_a_worker_started_before_the_server_is_its_spare(served):
     assert early.process is None  # stopped with the server
 
 
+def test_gloss_serve_starts_its_spare_before_the_server_and_stops_it_at_exit(
+        served, monkeypatch, capsys):
+    import argparse
+
+    import stages.apps.serve as serve
+    from stages.apps.serve_command import register
+
+    folder, store = served
+    seen = {}
+
+    def fake_create_app(*args, spare=None, **kwargs):  # the server refuses to start
+        seen["spare"], seen["alive"] = spare, spare.process.is_alive()
+        raise ValueError("refused for the test")
+
+    monkeypatch.setattr(serve, "create_app", fake_create_app)
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(), argparse.ArgumentParser(add_help=False))
+    args = parser.parse_args(["serve", "--dag", str(folder / "dag.yaml")])
+    args.store = str(store)
+    assert args.fn(args) == 2
+    assert seen["alive"]  # a running child was handed to the server as it was made
+    assert seen["spare"].process is None  # and stopped when the command ended
+    assert "refused for the test" in capsys.readouterr().err
+
+
 def _obj_text(mesh) -> str:
     """The mesh as OBJ text with its UVs."""
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
