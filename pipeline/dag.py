@@ -21,6 +21,9 @@ stages:
     stage: complete
     inputs: {model: {from: train.model, mesh: spot}}    # another mesh's artifact
     meshes: [fish]          # run this instance for some meshes only
+  train_seed1:              # a replicate: its own seed in place of the DAG's (other
+    stage: train            # instances of a stage otherwise share their seeds)
+    seed: 1
 ```
 
 Every problem is reported as one line naming the file, the line, the key and the fix.
@@ -54,7 +57,7 @@ __all__ = ["Dag", "DagError", "Instance", "Wire", "available_stages", "load_dag"
 ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 TOP_KEYS = ("name", "seed", "stages_package", "keep_going", "meshes", "stages")
 MESH_KEYS = ("id", "path", "glob", "generate", "params")
-INSTANCE_KEYS = ("stage", "params", "inputs", "meshes")
+INSTANCE_KEYS = ("stage", "params", "inputs", "meshes", "seed")
 
 
 class DagError(ValueError):
@@ -86,6 +89,7 @@ class Instance:
     params: dict[str, Any]
     wiring: dict[str, Wire | MeshSource | None]
     meshes: list[str] | None = None
+    seed: int | None = None  # None: the DAG's
 
 
 @dataclass
@@ -109,6 +113,11 @@ class Dag:
 
     def mesh(self, mesh_id: str) -> MeshEntry:
         return self._by_id[mesh_id]
+
+    def seed_of(self, name: str) -> int:
+        """The seed an instance's run seeds derive from: its own, else the DAG's."""
+        own = self.instances[name].seed
+        return self.seed if own is None else own
 
     def instance_meshes(self, name: str) -> list[str]:
         inst = self.instances[name]
@@ -356,7 +365,7 @@ def _load_instances(lines: _Lines, raw: Any, package: str, mesh_ids: list[str],
                     declarations: DeclarationCache, root: Path | None) -> dict[str, Instance]:
     if not isinstance(raw, dict) or not raw:
         raise lines.error(("stages",), "stages must be a mapping of instance name to "
-                          "{stage, params, inputs, meshes}")
+                          "{stage, params, inputs, meshes, seed}")
     instances: dict[str, Instance] = {}
     for name, entry in raw.items():
         where = ("stages", name)
@@ -419,7 +428,11 @@ def _load_instances(lines: _Lines, raw: Any, package: str, mesh_ids: list[str],
                     raise lines.error((*where, "meshes"), f"no mesh {m!r} in this DAG; "
                                       f"{suggest(str(m), mesh_ids)}")
             meshes = [str(m) for m in meshes]
-        instances[name] = Instance(name, stage, params, wiring, meshes)
+        seed = entry.get("seed")
+        if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
+            raise lines.error((*where, "seed"), f"an instance's seed is an integer (it replaces "
+                              f"the DAG's seed for this instance), got {seed!r}")
+        instances[name] = Instance(name, stage, params, wiring, meshes, seed)
     return instances
 
 

@@ -4,7 +4,7 @@ The cache key of a run is the digest of::
 
     {schema, stage, version, code, params}   -- the stage part, shared by many runs
     inputs                                   -- content digests of every input
-    seed                                     -- from (DAG seed, mesh id, stage name)
+    seed                                     -- from (DAG or instance seed, mesh id, stage)
 
 so equal keys mean equal work: the stored result is restored instead of recomputed, and an
 upstream re-run whose output is byte-identical changes no downstream key (early cutoff).
@@ -264,17 +264,22 @@ class KeyMaker:
         inputs = self.input_digests(node)
         if inputs is None:
             return False
-        seed = derive_seed(self.dag.seed, node.mesh_id, node.instance.stage.name)
+        seed = self.seed(node)
         node.key = digest_bytes(
             f"{self.static(node)[0]}|{canonical_json(inputs)}|{seed}".encode())
         node.inputs = inputs
         return True
 
+    def seed(self, node: Node) -> int:
+        """The run's seed: from the instance's seed (else the DAG's), the mesh and the stage,
+        so instances of one stage share their seeds unless one is given its own."""
+        return derive_seed(self.dag.seed_of(node.instance.name), node.mesh_id,
+                           node.instance.stage.name)
+
     def fields(self, node: Node) -> dict[str, Any]:
         """The fields of a keyed node's key, as its manifest records them."""
         inputs = node.inputs if node.inputs is not None else self.input_digests(node)
-        seed = derive_seed(self.dag.seed, node.mesh_id, node.instance.stage.name)
-        return {**self.static(node)[1], "inputs": inputs, "seed": seed}
+        return {**self.static(node)[1], "inputs": inputs, "seed": self.seed(node)}
 
 
 def input_paths(store: Store, node: Node) -> tuple[dict[str, Any], dict[str, Any]]:

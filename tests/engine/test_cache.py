@@ -10,6 +10,7 @@ import textwrap
 from pipeline.dag import load_dag
 from pipeline.executors import InlineExecutor, LocalExecutor
 from pipeline.runner import Runner
+from tests.engine.conftest import BASIC
 
 ALL = {f"{s}@{m}" for s in ("source", "double", "length", "tail") for m in ("a", "b")}
 
@@ -189,6 +190,29 @@ def test_seed_derives_from_dag_seed_mesh_and_stage(env):
     assert tail_a.split()[1] != tail_b.split()[1]
     env.write(env.dag_path.read_text().replace("seed: 3", "seed: 4"))
     assert {n.id for n in env.run().nodes if n.state == "ran"} == ALL
+
+
+def test_an_instance_seed_reruns_that_instance_only_and_its_own_default_is_the_dag_seed(env):
+    def tail_draws(summary) -> dict[str, str]:
+        return {n.id: env.store.output_path(n.outputs["out"]).read_text().split()[1]
+                for n in summary.nodes if n.id.startswith("tail")}
+
+    first = tail_draws(env.run())
+    # the DAG's own seed given as the instance's: the same keys, nothing re-runs
+    env.write(BASIC.replace("  tail: {}", "  tail: {seed: 3}"))
+    assert env.ran(env.run()) == set()
+    # a replicate beside the original, with a seed of its own: only its runs, other draws
+    env.write(BASIC + "  tail_replicate: {stage: tail, seed: 7}\n")
+    summary = env.run()
+    assert env.ran(summary) == {"tail_replicate@a", "tail_replicate@b"}
+    draws = tail_draws(summary)
+    assert {k: draws[k] for k in first} == first
+    assert draws["tail_replicate@a"] not in (first["tail@a"], draws["tail_replicate@b"])
+    # the replicate's seed given to the original instead: the replicate's run, restored
+    env.write(BASIC.replace("  tail: {}", "  tail: {seed: 7}"))
+    summary = env.run()
+    assert env.ran(summary) == set()
+    assert tail_draws(summary)["tail@a"] == draws["tail_replicate@a"]
 
 
 def test_views_link_into_the_store(env):

@@ -166,3 +166,9 @@ def test_a_stage_typo_lists_only_real_stages(env):
     listed = msg.split("available stages: ")[1].split(", ")
     assert {"train", "complete", "evaluate", "export", "prepare_mesh"} <= set(listed)
     assert not {"apps", "geometry", "io", "model", "figures"} & set(listed)  # not stages
+
+
+@pytest.mark.parametrize("seed", ["'one'", "1.5", "true"])
+def test_an_instance_seed_that_is_not_an_integer_is_named(env, seed):
+    msg = _err(env, HEAD + f"stages:\n  source: {{seed: {seed}}}\n")
+    assert ":6: stages.source.seed: an instance's seed is an integer" in msg
