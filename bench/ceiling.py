@@ -48,6 +48,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench.plots import save_figure  # noqa: E402
 
 ROWS = ("mean_colour", "surface_knn", "surface_kriging", "gloss", "law", "law_kriged", "oracle3",
         "oracle5")
@@ -167,7 +168,7 @@ def figure(path: Path, results: dict) -> None:
     from matplotlib.figure import Figure
 
     meshes = list(results)
-    fig = Figure(figsize=(8, 3.6))
+    fig = Figure(figsize=(8, 3.6), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     width = 0.8 / len(ROWS)
@@ -180,8 +181,7 @@ def figure(path: Path, results: dict) -> None:
     ax.set_ylabel("psnr_unseen (dB)")
     ax.set_title("completions against the generator's law and regressions fitted on the truth")
     ax.legend(fontsize=7, ncol=4, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
 
 
 def main() -> None:

@@ -3,10 +3,12 @@ against fine-tuning steps, on the benchmark's urchin (dags/steps.yaml).
 
     python bench/steps.py [--store artifacts] [--jobs 2] [--figure docs/quality_vs_steps.png]
 
-Each point is a fine-tune from the model's shipped base (250 steps), continued (1000, 3000 steps
-in all, a fresh optimizer at each point), completed from the test view and evaluated; the
-baselines are evaluated once and drawn as horizontal lines. Prints a table; the last line is one
-JSON object {model: {steps: {metric: value}}, "baselines": {method: {metric: value}}}.
+Each point is a fine-tune from the model's shipped base (250 steps), continued (1000, 3000 and
+6000 steps in all, a fresh optimizer at each point), completed from the test view and
+evaluated; the baselines are evaluated once and drawn as horizontal lines. About 95 minutes on 2
+cores over the benchmark's store (`--store` where bench/quality.py ran: the data is restored).
+Prints a table; the last line is one JSON object {model: {steps: {metric: value}}, "baselines":
+{method: {metric: value}}}.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+from bench.plots import save_figure  # noqa: E402
+
 METRICS = {"psnr_unseen": "PSNR unseen (dB), higher is better",
            "ssim_unseen": "SSIM unseen, higher is better", "swd": "SWD, lower is better"}
 MODELS = ("full", "no_geometry", "per_patch")
@@ -80,10 +85,7 @@ def _plot(curves: dict, baselines: dict, path: Path) -> Path:
         ax.set_title(title)
     axes[0].legend(fontsize=7)
     fig.suptitle("urchin: quality against fine-tuning steps (dashed: baselines)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    return path
+    return save_figure(fig, path)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from pipeline.store import Store
 from stages.model.folder import BASE_FOLDER, fine_tune_config, load_denoiser, shipped_base
 
 REPO = Path(__file__).resolve().parents[2]
-OTHER_DAGS = ("benchmark.yaml", "smoke.yaml", "batch.yaml", "quick.yaml")
+OTHER_DAGS = sorted(p.name for p in (REPO / "dags").glob("*.yaml") if p.name != "pretrain.yaml")
 
 TINY = """
 name: tiny_pretrain
