@@ -240,7 +240,8 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
             "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split,
             "init": "scratch" if base is None else str(base),
-            "prior": p.prior if config.geometry_prior else "none"}
+            "prior": p.prior if config.geometry_prior else "none",
+            "prior_dropout": p.prior_dropout if config.geometry_prior else 0.0}
     save_denoiser(ctx.outputs["model"], model, objective, training=info)
     _report(ctx.outputs["report"], model, shards, eval_split, objective, settings, history,
             info, ctx.seed, p, device)

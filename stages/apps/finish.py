@@ -32,7 +32,7 @@ class Finished(NamedTuple):
     without detail; covariance: the continuation's fitted covariance, or None without it."""
 
     texture: np.ndarray
-    gains: np.ndarray | None
+    gains: list[float] | None
     covariance: Covariance | None
 
 

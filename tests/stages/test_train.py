@@ -104,3 +104,29 @@ def test_killed_training_resumes_and_equals_uninterrupted(tmp_path):
     assert config["model"]["channels"] == [8, 16] and config["model"]["patch_size"] == 16
     assert config["training"]["prior"] == "mixed"  # the default, with geometry_prior 8
     assert torch.isfinite(next(iter(a.values()))).all()
+
+
+@pytest.mark.slow
+def test_prior_dropout_reaches_the_batches_and_the_model_folder_records_it(tmp_path):
+    store = tmp_path / "store"
+    for dropout in (0.0, 1.0):
+        dag = tmp_path / f"dropout_{dropout}.yaml"
+        dag.write_text(TINY.replace("name: tiny", f"name: tiny_{int(dropout)}")
+                       .replace("STEPS", "20")
+                       .replace("preview_steps: 2", f"preview_steps: 2, prior_dropout: {dropout}"))
+        _gloss(dag, store)
+    s = Store(store)
+    runs = [m for k in s.all_manifest_keys() if (m := s.read_manifest(k))["stage"] == "train"]
+    assert len(runs) == 2 and runs[0]["key"] != runs[1]["key"]
+    folders = {}
+    for run in runs:
+        folder = s.output_path(run["outputs"]["model"])
+        training = json.loads((folder / "config.json").read_text())["training"]
+        assert training["prior"] == "mixed"
+        folders[training["prior_dropout"]] = folder
+    assert set(folders) == {0.0, 1.0}
+    # the data upstream is one run's (restored); only the batches' hole fill differs
+    assert len([k for k in s.all_manifest_keys()
+                if s.read_manifest(k)["stage"] == "build_patches"]) == 1
+    a, b = (load_file(str(folders[d] / "model.safetensors")) for d in (0.0, 1.0))
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) > 1e-6
