@@ -8,8 +8,8 @@ error.
 
 Give the store where bench/quality.py ran: seed 0 is the benchmark's own run, restored with
 everything upstream, and each further seed takes two fine-tunes, two completions and one
-evaluation per mesh (about 20 minutes per mesh here; a fresh store runs the data too). The
-difference is ablation minus gloss, paired by seed (both models of a seed share it): the
+evaluation per mesh (seeds 1-3: about 32 minutes per mesh here; a fresh store runs the data
+too). The difference is ablation minus gloss, paired by seed (both models of a seed share it): the
 paper's ordering wants it negative on psnr_unseen and ssim_unseen and positive on swd. The
 figure (default <store>/views/seeds/seeds.png) draws each seed's pair. The last line is one JSON
 object {mesh: {"seeds": n, "gloss": {metric: mean}, "per_patch": {...}, "difference": {...},

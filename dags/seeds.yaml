@@ -1,14 +1,14 @@
-# Seed replicates of the benchmark's ablation comparison on the urchin, where it is closest:
-# gloss and the per-patch-attention ablation fine-tuned and completed with seeds 0-3, each pair
-# evaluated at the benchmark's evaluation cameras (evaluate keeps the DAG's seed). Seed 0 is the
-# benchmark's own run: over the benchmark's store (bench/seeds.py --store) it and everything
-# upstream are restored, and seeds 1-3 take about 32 minutes here. Another benchmark mesh is one
-# more line under meshes, e.g. {id: cylinder, generate: {shape: scaled_cylinder, seed: 3}}.
+# Seed replicates of the benchmark's ablation comparison on the two meshes it runs on, the urchin
+# and the cylinder: gloss and the per-patch-attention ablation fine-tuned and completed with
+# seeds 0-3, each pair evaluated at the benchmark's evaluation cameras (evaluate keeps the DAG's
+# seed). Seed 0 is the benchmark's own run: over the benchmark's store (bench/seeds.py --store)
+# it and everything upstream are restored, and seeds 1-3 take about 32 minutes per mesh here.
 name: seeds
 seed: 0
 keep_going: true
 meshes:
   - {id: urchin, generate: {shape: urchin, seed: 1}}
+  - {id: cylinder, generate: {shape: scaled_cylinder, seed: 3}}
 stages:
   prepare_mesh: {params: {texture_size: 512}}
   sample_cameras: {params: {count: 48, resolution: 256}}

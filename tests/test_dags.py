@@ -23,11 +23,11 @@ def test_the_seeds_dag_replicates_the_benchmark_with_seed_0_as_its_own_run():
     seeds, benchmark = load_dag(REPO / "dags" / "seeds.yaml"), load_dag(REPO / "dags" /
                                                                      "benchmark.yaml")
     assert seeds.seed == benchmark.seed
+    assert seeds.mesh_ids == ["urchin", "cylinder"]  # the meshes the ablations run on
     for mesh in seeds.mesh_ids:
         assert seeds.mesh(mesh).generate == benchmark.mesh(mesh).generate
-        for stage in ("build_patches", "train", "train_per_patch"):
-            ours = {"build_patches": "build_patches", "train": "train_s0",
-                    "train_per_patch": "train_pp_s0"}[stage]
-            assert seeds.params_json(ours, mesh) == benchmark.params_json(stage, mesh)
+        for ours, theirs in [("build_patches", "build_patches"), ("train_s0", "train"),
+                             ("train_pp_s0", "train_per_patch")]:
+            assert seeds.params_json(ours, mesh) == benchmark.params_json(theirs, mesh)
     assert [seeds.seed_of(f"train_s{r}") for r in range(4)] == [0, 1, 2, 3]
     assert seeds.seed_of("evaluate_s3") == benchmark.seed  # the same evaluation cameras
