@@ -23,7 +23,7 @@ def test_the_seeds_dag_replicates_the_benchmark_with_seed_0_as_its_own_run():
     seeds, benchmark = load_dag(REPO / "dags" / "seeds.yaml"), load_dag(REPO / "dags" /
                                                                      "benchmark.yaml")
     assert seeds.seed == benchmark.seed
-    assert seeds.mesh_ids == ["urchin", "cylinder"]  # the meshes the ablations run on
+    assert seeds.mesh_ids == benchmark.instance_meshes("train_per_patch") == ["urchin", "cylinder"]
     for mesh in seeds.mesh_ids:
         assert seeds.mesh(mesh).generate == benchmark.mesh(mesh).generate
         for ours, theirs in [("build_patches", "build_patches"), ("train_s0", "train"),
