@@ -151,7 +151,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     from stages.model.augment import ColourAugment
     from stages.model.config import ModelConfig
     from stages.model.ema import EMA
-    from stages.model.folder import fine_tune_config, load_weights, save_denoiser
+    from stages.model.folder import base_identity, fine_tune_config, load_weights, save_denoiser
     from stages.model.masks import MaskMixture
     from stages.model.objective import make_objective
 
@@ -239,7 +239,7 @@ def fit_model(ctx: Context[TrainingParams], shards, base) -> None:
     final = history["val"][-1]
     info = {"steps": p.steps, "seed": ctx.seed, "batch_size": p.batch_size,
             "val_loss_raw": final[1], "val_loss_ema": final[2], "eval_split": eval_split,
-            "init": "scratch" if base is None else str(base),
+            **base_identity(base),
             "prior": p.prior if config.geometry_prior else "none",
             "prior_dropout": p.prior_dropout if config.geometry_prior else 0.0}
     save_denoiser(ctx.outputs["model"], model, objective, training=info)

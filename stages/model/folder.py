@@ -87,6 +87,22 @@ def shipped_base(geometry: bool = True, attention: str = "batch") -> Path:
     return folder
 
 
+def base_identity(folder: str | os.PathLike | None) -> dict[str, str]:
+    """How a model folder's training info names the base it was fine-tuned from, the same on
+    every machine: `init` is "scratch" (None), "shipped:<name>" for a shipped base (not its path
+    on the machine that trained), or the folder as given; `init_blake3` is the blake3 digest of
+    the base's weights file (a shipped base's is its `provenance.json` `weights_blake3`)."""
+    import blake3
+
+    if folder is None:
+        return {"init": "scratch"}
+    folder = Path(folder)
+    shipped = folder.resolve().parent == BASE_FOLDER.resolve()
+    weights = folder / "model.safetensors"
+    return {"init": f"shipped:{folder.name}" if shipped else str(folder),
+            "init_blake3": blake3.blake3(weights.read_bytes()).hexdigest()}
+
+
 def fine_tune_config(
     folder: str | os.PathLike,
     patch_size: int,

@@ -18,7 +18,13 @@ from safetensors.torch import load_file
 
 from pipeline.dag import load_dag
 from pipeline.store import Store
-from stages.model.folder import BASE_FOLDER, fine_tune_config, load_denoiser, shipped_base
+from stages.model.folder import (
+    BASE_FOLDER,
+    base_identity,
+    fine_tune_config,
+    load_denoiser,
+    shipped_base,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 OTHER_DAGS = sorted(p.name for p in (REPO / "dags").glob("*.yaml") if p.name != "pretrain.yaml")
@@ -90,6 +96,19 @@ def test_the_shipped_base_models_are_what_their_provenance_says(name):
     attention = "per_patch" if "per_patch" in name else "batch"
     assert (model.config.geometry, model.config.attention) == (geometry, attention)
     assert shipped_base(geometry, attention) == folder
+    # a model fine-tuned from it names it by name and digest, not by this machine's path
+    assert base_identity(folder) == {"init": f"shipped:{name}",
+                                     "init_blake3": provenance["weights_blake3"]}
+
+
+def test_a_base_outside_the_package_is_named_as_given(tmp_path):
+    assert base_identity(None) == {"init": "scratch"}
+    copy = tmp_path / "base"  # the shipped base's files, but not the shipped folder
+    copy.mkdir()
+    weights = (BASE_FOLDER / "base" / "model.safetensors").read_bytes()
+    (copy / "model.safetensors").write_bytes(weights)
+    assert base_identity(copy) == {"init": str(copy),
+                                   "init_blake3": blake3.blake3(weights).hexdigest()}
 
 
 @pytest.mark.slow
@@ -118,7 +137,10 @@ def test_pretrain_over_two_meshes_then_fine_tune(tmp_path):
     a, b = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
     assert a.keys() == b.keys()
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
-    assert json.loads((tuned / "config.json").read_text())["training"]["init"] == str(base)
+    training = json.loads((tuned / "config.json").read_text())["training"]
+    assert training["init"] == str(base)
+    assert training["init_blake3"] == blake3.blake3(
+        (base / "model.safetensors").read_bytes()).hexdigest()
     # a wired base with init scratch is a contradiction
     contradiction = tmp_path / "contradiction.yaml"
     contradiction.write_text(fine.read_text().replace("tiny_fine", "tiny_bad").replace(
