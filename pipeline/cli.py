@@ -422,7 +422,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     # Commands added by other packages are loaded only when asked for (keeps `gloss run` fast).
     parser = build_parser(plugins=not (argv and argv[0] in BUILTIN))
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # argparse stops a `nargs="*"` positional at the first option, so targets given after the
+    # options (`gloss run DAG --mesh a train`) come back as extra words: they are targets too.
+    if extra and hasattr(args, "targets") and not any(e.startswith("-") for e in extra):
+        args.targets = [*args.targets, *extra]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return args.fn(args)
     except (DagError, PlanError, SlotSettingError, RemoteError) as exc:

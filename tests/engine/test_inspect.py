@@ -126,3 +126,21 @@ def test_single_runs_outside_a_dag_are_pinned(env):
     pins = env.store.pins()
     assert len(pins) == 2 and all("outside a DAG" in v for v in pins.values())
     assert "double@a" in env.gloss("pins").stdout
+
+
+def test_targets_may_come_before_or_after_the_options(env):
+    before = env.gloss("status", "dag.yaml", "double", "--mesh", "a", "--json")
+    after = env.gloss("status", "dag.yaml", "--mesh", "a", "--json", "double")
+    split = env.gloss("status", "dag.yaml", "source", "--mesh", "a", "double")
+    assert before.returncode == after.returncode == split.returncode == 1
+    rows = json.loads(after.stdout)
+    assert rows == json.loads(before.stdout)
+    assert {(r["stage"], r["mesh"]) for r in rows} == {("source", "a"), ("double", "a")}
+    proc = env.gloss("run", "dag.yaml", "--mesh", "b", "-q", "double")
+    assert proc.returncode == 0, proc.stderr
+    ran = {(r["stage"], r["mesh"]) for r in json.loads(
+        env.gloss("status", "dag.yaml", "--json").stdout) if r["state"] == "cached"}
+    assert ran == {("source", "b"), ("double", "b")}
+    # an option no command has is still an error, wherever it stands
+    proc = env.gloss("status", "dag.yaml", "double", "--colour")
+    assert proc.returncode == 2 and "unrecognized arguments: --colour" in proc.stderr
