@@ -390,7 +390,7 @@ def _usd_mesh_parts(mesh, world: np.ndarray, notes: list[str]) -> list[SourcePar
         groups.insert(0, (binding.ComputeBoundMaterial()[0], rest))
     parts = []
     for material, polygons in groups:
-        tri_corners = _fan_triangles(counts, polygons)  # (T, 3) corner indices
+        tri_corners = _triangulate(points, corners, counts, polygons)  # (T, 3) corners
         if flip:
             tri_corners = tri_corners[:, ::-1]
         name = material.GetPrim().GetName() if material else prim.GetName()
@@ -431,13 +431,66 @@ def _usd_corner_uv(prim, counts, corners, n_points: int, notes) -> np.ndarray | 
     return None
 
 
-def _fan_triangles(counts: np.ndarray, polygons: np.ndarray) -> np.ndarray:
-    """(T, 3) corner indices triangulating the chosen polygons as fans (corner 0, i, i + 1)."""
+def _triangulate(points: np.ndarray, corners: np.ndarray, counts: np.ndarray,
+                 polygons: np.ndarray) -> np.ndarray:
+    """(T, 3) corner indices triangulating the chosen polygons, n - 2 triangles each in polygon
+    order, with the polygon's winding. Convex polygons are fans (corner 0, i, i + 1); a concave
+    quad is split along the diagonal from its reflex corner; other concave polygons are ear-
+    clipped (mapbox_earcut) in their best-fit plane. A polygon earcut cannot split (it crosses
+    itself) stays a fan."""
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[polygons]
-    n_tri = np.maximum(counts[polygons] - 2, 0)
+    sizes = counts[polygons]
+    n_tri = np.maximum(sizes - 2, 0)
     first = np.repeat(starts, n_tri)
     step = np.arange(n_tri.sum()) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri)
-    return np.stack([first, first + step + 1, first + step + 2], axis=1)
+    triangles = np.stack([first, first + step + 1, first + step + 2], axis=1)
+
+    # Reflex corners, per corner of every polygon of 4 or more, against the polygon's Newell
+    # normal (its orientation follows the winding).
+    many = np.flatnonzero(sizes >= 4)
+    if len(many) == 0:
+        return triangles
+    size = sizes[many]
+    local = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size)
+    base = np.repeat(starts[many], size)
+    ring = np.repeat(size, size)
+    at = points[corners[base + local]]
+    after = points[corners[base + (local + 1) % ring]]
+    before = points[corners[base + (local - 1) % ring]]
+    normal = np.add.reduceat(np.cross(at, after), np.cumsum(size) - size)
+    turn = np.einsum("ij,ij->i", np.cross(at - before, after - at), np.repeat(normal, size, 0))
+    reflex = turn < -1e-12 * np.repeat(np.einsum("ij,ij->i", normal, normal), size)
+    concave = np.add.reduceat(reflex, np.cumsum(size) - size) > 0
+    rows = np.cumsum(n_tri) - n_tri  # each polygon's first triangle
+    for j in np.flatnonzero(concave):
+        i, n, start = many[j], size[j], starts[many[j]]
+        flags = reflex[np.cumsum(size)[j] - n:np.cumsum(size)[j]]
+        if n == 4:
+            if flags[1] or flags[3]:  # the diagonal 0-2 lies outside: split along 1-3
+                triangles[rows[i]:rows[i] + 2] = start + np.array([[1, 2, 3], [1, 3, 0]])
+            continue
+        ears = _ear_clip(points[corners[start:start + n]], normal[j])
+        if ears is not None:
+            triangles[rows[i]:rows[i] + n - 2] = start + ears
+    return triangles
+
+
+def _ear_clip(ring: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
+    """(n - 2, 3) local corner indices ear-clipping one polygon (n, 3) in the plane of its
+    normal, with its winding, or None where earcut cannot (a polygon that crosses itself)."""
+    import mapbox_earcut
+
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal / np.linalg.norm(normal), u)
+    flat = np.column_stack([ring @ u, ring @ v])
+    ears = mapbox_earcut.triangulate_float64(flat, np.array([len(ring)], dtype=np.uint32))
+    ears = ears.reshape(-1, 3).astype(np.int64)
+    if len(ears) != len(ring) - 2:
+        return None
+    a, b, c = flat[ears[:, 0]], flat[ears[:, 1]], flat[ears[:, 2]]
+    cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    return np.where((cross < 0)[:, None], ears[:, ::-1], ears)
 
 
 def _split_corners(points, corners, corner_uv, tri_corners):

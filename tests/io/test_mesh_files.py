@@ -220,3 +220,43 @@ def test_bad_meshes_in_files_are_named_in_the_error(tmp_path, text, message):
     (tmp_path / "empty.obj").write_text(text)
     with pytest.raises(MeshError, match=message):
         prepare_mesh(load_mesh_file(tmp_path / "empty.obj"))
+
+
+@pytest.mark.parametrize("left_handed", [False, True], ids=["right", "left"])
+def test_usd_concave_polygons_are_triangulated_inside_themselves(tmp_path, left_handed):
+    from pxr import Usd, UsdGeom, Vt
+
+    # A dart (concave quad, reflex corner 1), an L (concave hexagon, reflex corner 4), a star
+    # (ten corners, five reflex) and a convex pentagon, all in the plane z = 0, wound
+    # counter-clockwise seen from +z.
+    dart = [(0, 0), (1, 0.4), (2, 0), (1, 2)]
+    ell = [(3, 0), (5, 0), (5, 1), (4, 1), (4, 3), (3, 3)]
+    star = [(7 + (1.0 if k % 2 == 0 else 0.4) * np.cos(np.pi / 2 + k * np.pi / 5),
+             1 + (1.0 if k % 2 == 0 else 0.4) * np.sin(np.pi / 2 + k * np.pi / 5))
+            for k in range(10)]
+    pentagon = [(9, 0), (10, 0), (10.5, 1), (9.5, 1.8), (8.5, 1)]
+    rings = [dart, ell, star, pentagon]
+    rings = [r[::-1] for r in rings] if left_handed else rings  # clockwise in a left-handed mesh
+    stage = Usd.Stage.CreateNew(str(tmp_path / "concave.usda"))
+    mesh = UsdGeom.Mesh.Define(stage, "/Shapes")
+    mesh.CreatePointsAttr(Vt.Vec3fArray([(x, y, 0.0) for r in rings for x, y in r]))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([len(r) for r in rings]))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(list(range(sum(map(len, rings))))))
+    if left_handed:
+        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    stage.GetRootLayer().Save()
+
+    (part,) = load_mesh_file(tmp_path / "concave.usda").parts
+    assert len(part.faces) == sum(len(r) - 2 for r in rings)
+    corners = part.vertices[part.faces]  # (T, 3, 3)
+    normal_z = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2]
+    assert (normal_z > 0).all()  # every triangle keeps the polygons' outward winding (+z)
+    areas = normal_z / 2
+    start = 0
+    for ring in rings:
+        x, y = np.array(ring, dtype=np.float64).T
+        polygon = abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2
+        n = len(ring) - 2
+        # triangles that cover the polygon exactly once: no overlap, nothing outside it
+        np.testing.assert_allclose(areas[start:start + n].sum(), polygon, rtol=1e-5)
+        start += n
