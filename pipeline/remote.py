@@ -13,7 +13,9 @@ root, the same content-addressed layout as the local store::
 Uploads go to a temporary key and are moved to their final key only once whole, so an upload
 interrupted half-way is never visible as a blob, and a manifest on the remote means its blobs are
 there. Downloads land in the local store's tmp/ and are published as blobs only after their
-digest is checked: a truncated or corrupt download is discarded and its run is recomputed.
+digest is checked: a truncated or corrupt download is discarded and its run is recomputed. The
+blobs of one run move `transfers` at a time (threads: an S3 request waits on the network far
+longer than on this process), its manifest after all of them.
 
 The remote is read through by `gloss run --remote URL` (a run that the local store lacks, or
 whose files there are missing or bad, is restored from the remote before it would be computed),
@@ -24,14 +26,16 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from .store import Store
 
+TRANSFERS = 8  # blobs of one run moved at once (within botocore's pool of 10 connections)
 FIX = ("check the URL (a folder, file:///path or s3://bucket/prefix; the bucket must exist), "
        "the S3 endpoint (AWS_ENDPOINT_URL_S3, AWS_ENDPOINT_URL or FSSPEC_S3_ENDPOINT_URL) and "
        "the credentials (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY)")
@@ -75,15 +79,29 @@ class Transfer:
         return f"{self.runs} runs ({self.blobs} blobs, {self.bytes:,} bytes)"
 
 
+class Fetched(NamedTuple):
+    """One blob download: its bytes, and why it failed (None: published; "missing" on the
+    remote; "bad": its content does not match its digest; "broken": the transport failed)."""
+
+    digest: str
+    bytes: int
+    why: str | None
+    error: str = ""
+
+
 class Remote:
     """The remote cache at `url`. Opening it checks that it can be reached (RemoteError if not);
-    `holds_runs` says whether anything was pushed there yet."""
+    `holds_runs` says whether anything was pushed there yet. `transfers`: blobs of one run
+    uploaded or downloaded at once (1: one after the other)."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, transfers: int = TRANSFERS):
         import fsspec  # here, not at import: `gloss run` without a remote does not load it
         from fsspec.utils import get_protocol
 
+        if transfers < 1:
+            raise ValueError(f"transfers must be at least 1, got {transfers}")
         self.url = url
+        self.transfers = transfers
         protocol = get_protocol(url)
         try:
             self.fs, self.root = fsspec.url_to_fs(url, skip_instance_cache=True,
@@ -128,6 +146,20 @@ class Remote:
             raise RemoteError(f"remote {self.url!r} {what}: {type(exc).__name__}: {exc}; {FIX}"
                               ) from exc
 
+    def _each(self, fn: Callable[[Any], Any], items: list) -> list:
+        """fn over items, `transfers` at a time; the results in order. The first error is
+        raised once the calls already started have ended (those not started are cancelled)."""
+        if self.transfers == 1 or len(items) < 2:
+            return [fn(item) for item in items]
+        with ThreadPoolExecutor(min(self.transfers, len(items))) as pool:
+            futures = [pool.submit(fn, item) for item in items]
+            try:
+                return [f.result() for f in futures]
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+
     # --- push ----------------------------------------------------------------------------
     def push(self, store: Store, keys: Iterable[str]) -> Transfer:
         """Upload the runs `keys` of `store`: each run's blobs that the remote lacks, then its
@@ -143,20 +175,30 @@ class Remote:
                 if self.fs.exists(self._manifest(key)):
                     report.present += 1
                     continue
+                files = {}  # digest -> (path, size): a blob in two outputs is sent once
                 for record in manifest["outputs"].values():
                     base = store.output_path(record)
                     for rel, digest, size, *_ in record["files"]:
-                        if self.fs.exists(self._blob(digest)):
-                            continue
-                        self._upload(base / rel if rel else base, self._blob(digest), size)
-                        report.blobs += 1
-                        report.bytes += size
+                        files.setdefault(digest, (base / rel if rel else base, size))
+                sent = [size for size in self._each(self._push_blob, list(files.items()))
+                        if size is not None]
+                report.blobs += len(sent)
+                report.bytes += sum(sent)
                 text = json.dumps(manifest, sort_keys=True).encode()
                 tmp = self._tmp(key)
                 self.fs.pipe_file(tmp, text)
                 self.fs.mv(tmp, self._manifest(key))
                 report.runs += 1
         return report
+
+    def _push_blob(self, item: tuple[str, tuple[Path, int]]) -> int | None:
+        """Upload one blob (digest, (local path, size)) unless the remote has it: its size, or
+        None when it was there."""
+        digest, (path, size) = item
+        if self.fs.exists(self._blob(digest)):
+            return None
+        self._upload(path, self._blob(digest), size)
+        return size
 
     def _upload(self, path: Path, final: str, size: int) -> None:
         """Copy a local file to `final` through a temporary key; a partial upload is removed
@@ -186,13 +228,28 @@ class Remote:
         manifest = self._read_manifest(key)
         if manifest is None:
             return None
-        fetched = set()
-        for digest, size in _files(manifest):
-            if digest in fetched or store.has_blob(digest):
-                continue
-            if not self._download(store, digest, size, manifest):
-                return None
-            fetched.add(digest)
+        wanted = dict(_files(manifest))  # digest -> size, each blob once
+        results = self._each(lambda d: self._download(store, d),
+                             [d for d in wanted if not store.has_blob(d)])
+        run = f"{manifest['instance']}@{manifest.get('mesh') or '*'}"
+        for got in results:
+            if got.why is None:
+                self.pulled.blobs += 1
+                self.pulled.bytes += got.bytes
+            elif got.why == "broken":
+                if not self.broken:
+                    self._broke(got.error)
+            elif got.why == "missing":
+                self.pulled.problems.append(f"{run}: blob {got.digest[:16]} is not on "
+                                            f"{self.url} (push the run again); the run is "
+                                            "computed")
+            else:
+                self.pulled.problems.append(
+                    f"{run}: blob {got.digest[:16]} from {self.url} failed verification "
+                    f"({got.bytes} of {wanted[got.digest]} bytes, content does not match its "
+                    "digest); discarded, the run is computed")
+        if any(got.why is not None for got in results):
+            return None
         outputs = {name: store.link_output(record)
                    for name, record in manifest["outputs"].items()}
         manifest["outputs"] = outputs
@@ -216,32 +273,21 @@ class Remote:
             self._broke(f"{type(exc).__name__}: {exc}")
             return None
 
-    def _download(self, store: Store, digest: str, size: int, manifest: dict) -> bool:
-        """Fetch blob `digest` into the store's tmp/, publish it once its digest checks out."""
-        run = f"{manifest['instance']}@{manifest.get('mesh') or '*'}"
+    def _download(self, store: Store, digest: str) -> Fetched:
+        """Fetch blob `digest` into the store's tmp/ and publish it once its digest checks out
+        (one of `restore`'s transfers, on its threads: it reports, `restore` records)."""
         tmp = store.root / "tmp" / f"remote-{digest}.{uuid.uuid4().hex[:8]}"
         tmp.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.fs.get_file(self._blob(digest), str(tmp))
         except FileNotFoundError:
             tmp.unlink(missing_ok=True)
-            self.pulled.problems.append(f"{run}: blob {digest[:16]} is not on {self.url} "
-                                        "(push the run again); the run is computed")
-            return False
+            return Fetched(digest, 0, "missing")
         except Exception as exc:  # see _errors
             tmp.unlink(missing_ok=True)
-            self._broke(f"{type(exc).__name__}: {exc}")
-            return False
+            return Fetched(digest, 0, "broken", f"{type(exc).__name__}: {exc}")
         got = tmp.stat().st_size
-        if not store.add_blob(tmp, digest):
-            self.pulled.problems.append(
-                f"{run}: blob {digest[:16]} from {self.url} failed verification ({got} of "
-                f"{size} bytes, content does not match its digest); discarded, the run is "
-                "computed")
-            return False
-        self.pulled.blobs += 1
-        self.pulled.bytes += got
-        return True
+        return Fetched(digest, got, None if store.add_blob(tmp, digest) else "bad")
 
     def _broke(self, error: str) -> None:
         self.broken = error

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 import socket
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -328,3 +329,50 @@ def test_folder_remote_keeps_the_store_layout(renv, tmp_path):
     shutil.rmtree(root / "blobs")
     summary = _run_here(renv, Store(tmp_path / "fresh"), Remote(str(root)))
     assert (summary.ran, summary.from_remote) == (RUNS, 0)  # manifests without blobs: computed
+
+
+# --- transfers at once ------------------------------------------------------------------------
+BURST = DAG.replace("  counted: {params: {record: executions.txt}}\n",
+                    "  burst: {params: {files: 12, kib: 1, min_s: 0, max_s: 0}}\n")
+
+
+@pytest.mark.parametrize("transfers", [1, 4])
+def test_a_runs_blobs_move_transfers_at_a_time(renv, tmp_path, monkeypatch, transfers):
+    renv.write(BURST)
+    summary = _run_here(renv, renv.store)
+    keys = [n.key for n in summary.nodes]
+    url = str(tmp_path / "remote")
+    remote = Remote(url, transfers)
+    lock, flight, most = threading.Lock(), [0], [0]
+
+    def slowly(transfer):
+        """The transfer, counted while it is in flight and made to last 20 ms."""
+        def wrapped(*args, **kw):
+            with lock:
+                flight[0] += 1
+                most[0] = max(most[0], flight[0])
+            try:
+                time.sleep(0.02)
+                return transfer(*args, **kw)
+            finally:
+                with lock:
+                    flight[0] -= 1
+        return wrapped
+
+    monkeypatch.setattr(remote.fs, "put_file", slowly(remote.fs.put_file))
+    pushed = remote.push(renv.store, keys)
+    # 2 sources, 2 doubles (data + 2 parts) and 2 bursts (12 pieces, index, text): 36 blobs
+    assert (pushed.runs, pushed.blobs) == (6, 36)
+    assert most[0] == transfers  # a burst run's 14 blobs go up `transfers` at a time
+    fresh, back = Store(tmp_path / "fresh"), Remote(url, transfers)
+    most[0] = 0
+    monkeypatch.setattr(back.fs, "get_file", slowly(back.fs.get_file))
+    assert _runner(renv, fresh, back).pull() == []
+    assert most[0] == transfers and back.pulled.blobs == 36 and back.pulled.problems == []
+    assert fresh.verify() == []
+    assert (_run_here(renv, fresh).ran, _run_here(renv, fresh).restored) == (0, 6)
+
+
+def test_transfers_below_one_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="transfers must be at least 1, got 0"):
+        Remote(str(tmp_path / "remote"), 0)
