@@ -462,9 +462,10 @@ def _triangulate(points: np.ndarray, corners: np.ndarray, counts: np.ndarray,
     reflex = turn < -1e-12 * np.repeat(np.einsum("ij,ij->i", normal, normal), size)
     concave = np.add.reduceat(reflex, np.cumsum(size) - size) > 0
     rows = np.cumsum(n_tri) - n_tri  # each polygon's first triangle
+    ends = np.cumsum(size)  # each polygon's end in the per-corner arrays
     for j in np.flatnonzero(concave):
         i, n, start = many[j], size[j], starts[many[j]]
-        flags = reflex[np.cumsum(size)[j] - n:np.cumsum(size)[j]]
+        flags = reflex[ends[j] - n:ends[j]]
         if n == 4:
             if flags[1] or flags[3]:  # the diagonal 0-2 lies outside: split along 1-3
                 triangles[rows[i]:rows[i] + 2] = start + np.array([[1, 2, 3], [1, 3, 0]])
@@ -480,9 +481,13 @@ def _ear_clip(ring: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
     normal, with its winding, or None where earcut cannot (a polygon that crosses itself)."""
     import mapbox_earcut
 
-    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    length = np.linalg.norm(normal)
+    if length == 0:
+        return None
+    w = normal / length
+    u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)
-    v = np.cross(normal / np.linalg.norm(normal), u)
+    v = np.cross(w, u)
     flat = np.column_stack([ring @ u, ring @ v])
     ears = mapbox_earcut.triangulate_float64(flat, np.array([len(ring)], dtype=np.uint32))
     ears = ears.reshape(-1, 3).astype(np.int64)

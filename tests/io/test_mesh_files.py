@@ -223,12 +223,14 @@ def test_bad_meshes_in_files_are_named_in_the_error(tmp_path, text, message):
 
 
 @pytest.mark.parametrize("left_handed", [False, True], ids=["right", "left"])
-def test_usd_concave_polygons_are_triangulated_inside_themselves(tmp_path, left_handed):
+@pytest.mark.parametrize("plane", ["xy", "yz"])
+def test_usd_concave_polygons_are_triangulated_inside_themselves(tmp_path, left_handed, plane):
     from pxr import Usd, UsdGeom, Vt
 
     # A dart (concave quad, reflex corner 1), an L (concave hexagon, reflex corner 4), a star
-    # (ten corners, five reflex) and a convex pentagon, all in the plane z = 0, wound
-    # counter-clockwise seen from +z.
+    # (ten corners, five reflex) and a convex pentagon, wound counter-clockwise seen from +z in
+    # the plane z = 0 (xy), or, a tenth the size, from +x in the plane x = 0 (yz: the polygons'
+    # normals along x and shorter than 1).
     dart = [(0, 0), (1, 0.4), (2, 0), (1, 2)]
     ell = [(3, 0), (5, 0), (5, 1), (4, 1), (4, 3), (3, 3)]
     star = [(7 + (1.0 if k % 2 == 0 else 0.4) * np.cos(np.pi / 2 + k * np.pi / 5),
@@ -239,7 +241,10 @@ def test_usd_concave_polygons_are_triangulated_inside_themselves(tmp_path, left_
     rings = [r[::-1] for r in rings] if left_handed else rings  # clockwise in a left-handed mesh
     stage = Usd.Stage.CreateNew(str(tmp_path / "concave.usda"))
     mesh = UsdGeom.Mesh.Define(stage, "/Shapes")
-    mesh.CreatePointsAttr(Vt.Vec3fArray([(x, y, 0.0) for r in rings for x, y in r]))
+    scale, axis = (1.0, 2) if plane == "xy" else (0.1, 0)
+    flat = [(scale * x, scale * y) for r in rings for x, y in r]
+    mesh.CreatePointsAttr(Vt.Vec3fArray(
+        [(x, y, 0.0) if plane == "xy" else (0.0, x, y) for x, y in flat]))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray([len(r) for r in rings]))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(list(range(sum(map(len, rings))))))
     if left_handed:
@@ -249,9 +254,9 @@ def test_usd_concave_polygons_are_triangulated_inside_themselves(tmp_path, left_
     (part,) = load_mesh_file(tmp_path / "concave.usda").parts
     assert len(part.faces) == sum(len(r) - 2 for r in rings)
     corners = part.vertices[part.faces]  # (T, 3, 3)
-    normal_z = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, 2]
-    assert (normal_z > 0).all()  # every triangle keeps the polygons' outward winding (+z)
-    areas = normal_z / 2
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])[:, axis]
+    assert (normal > 0).all()  # every triangle keeps the polygons' winding (+z, or +x)
+    areas = normal / 2 / scale**2
     start = 0
     for ring in rings:
         x, y = np.array(ring, dtype=np.float64).T
