@@ -451,21 +451,21 @@ def _triangulate(points: np.ndarray, corners: np.ndarray, counts: np.ndarray,
     if len(many) == 0:
         return triangles
     size = sizes[many]
-    local = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size)
+    offsets = np.cumsum(size) - size  # each polygon's first entry in the per-corner arrays
+    local = np.arange(size.sum()) - np.repeat(offsets, size)
     base = np.repeat(starts[many], size)
     ring = np.repeat(size, size)
     at = points[corners[base + local]]
     after = points[corners[base + (local + 1) % ring]]
     before = points[corners[base + (local - 1) % ring]]
-    normal = np.add.reduceat(np.cross(at, after), np.cumsum(size) - size)
+    normal = np.add.reduceat(np.cross(at, after), offsets)
     turn = np.einsum("ij,ij->i", np.cross(at - before, after - at), np.repeat(normal, size, 0))
     reflex = turn < -1e-12 * np.repeat(np.einsum("ij,ij->i", normal, normal), size)
-    concave = np.add.reduceat(reflex, np.cumsum(size) - size) > 0
+    concave = np.add.reduceat(reflex, offsets) > 0
     rows = np.cumsum(n_tri) - n_tri  # each polygon's first triangle
-    ends = np.cumsum(size)  # each polygon's end in the per-corner arrays
     for j in np.flatnonzero(concave):
         i, n, start = many[j], size[j], starts[many[j]]
-        flags = reflex[ends[j] - n:ends[j]]
+        flags = reflex[offsets[j]:offsets[j] + n]
         if n == 4:
             if flags[1] or flags[3]:  # the diagonal 0-2 lies outside: split along 1-3
                 triangles[rows[i]:rows[i] + 2] = start + np.array([[1, 2, 3], [1, 3, 0]])
